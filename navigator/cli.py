@@ -21,6 +21,7 @@ STAGE_CLIS = (
     "navigator.planning.cli",
     "navigator.imaging.cli",
     "navigator.robot.cli",
+    "navigator.analysis.cli",
     "navigator.loop_cli",
 )
 

@@ -1,1 +1,1 @@
-"""analysis"""
+"""analysis: the paper's tracking error on recordings, figures and the `analyze` command."""

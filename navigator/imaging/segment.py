@@ -1,0 +1,564 @@
+"""Guidewire segmentation: frame -> ordered wire centerline (base to tip) and tip pixel.
+
+Classical pipeline (budget: a few ms per 1024 x 1024 frame, one core):
+1. grey float, downscale to a working size (~512 px), sqrt (variance-stabilises quantum
+   noise), Gaussian smoothing;
+2. a two-sided ridge filter (8 directions o, |o| ~ 2 px, cv2 min/max):
+   max_o min(G(p + o), G(p - o)) - G(p): a dark line must be darker than BOTH sides, which
+   rejects the edges of bones and of contrast-filled vessels; normalised by a robust noise
+   estimate;
+3. hysteresis threshold, connected components, the strongest long component is the tool
+   (wire, possibly inside a catheter);
+4. skeleton + longest geodesic path (numba BFS) -> ordered pixels;
+5. on the full-resolution image: lateral profiles along the path give a sub-pixel
+   centreline and the tool width; the wide part is the catheter, the thin part beyond it is
+   the wire (no thin part -> "not found"); the tip is the end away from the catheter,
+   refined to sub-pixel by the half-contrast crossing along the wire axis.
+Pixels are (col, row) of the input image.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from numba import njit
+
+from navigator.errors import InputError
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """Tuning of `segment_wire` (pixels of the working image unless named _mm / _full)."""
+
+    work_px: int = 512              # longer side of the working image
+    smooth_sigma: float = 1.0       # Gaussian sigma before the ridge filter
+    z_high: float = 6.0             # seed threshold (noise units)
+    z_low: float = 3.0              # grow threshold
+    min_length_mm: float = 4.0      # shortest tool component accepted
+    min_wire_mm: float = 1.5        # shortest visible wire beyond the catheter
+    catheter_probe_mm: float = 0.58 # lateral probe: beyond a 0.038" wire's radius, inside a 4 F catheter
+    catheter_ratio: float = 0.2     # darkness at the probe / at the centre above this: catheter
+    trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
+    catheter_max_mm: float = 2.4    # widest catheter expected (7 F): the background lies beyond
+    profile_half_full: float = 14.0 # lateral profile half-length (full-res px)
+
+
+@dataclass(frozen=True)
+class WireDetection:
+    """Result of `segment_wire`. Pixels (col, row) of the input image; nan when not found."""
+
+    found: bool
+    tip_px: np.ndarray                    # (2,)
+    centerline_px: np.ndarray             # (N, 2) wire, base (catheter tip or path start) to tip
+    tip_direction: np.ndarray             # (2,) unit, pointing distally
+    catheter_tip_px: np.ndarray           # (2,) where the wire leaves the catheter (nan: none seen)
+    tool_px: np.ndarray                   # (K, 2) the whole tool path (catheter + wire)
+    width_px: float                       # wire FWHM (full-res px)
+    score: float                          # mean ridge response of the tool (noise units)
+    reason: str = ""                      # why not found
+    timings_ms: dict = field(default_factory=dict)
+
+    def to_dict(self, mm_per_px: float | None = None) -> dict:
+        d = {"found": self.found, "reason": self.reason,
+             "tip_px": None if not self.found else [round(float(v), 3) for v in self.tip_px],
+             "centerline_px": [[round(float(a), 2), round(float(b), 2)] for a, b in self.centerline_px],
+             "catheter_tip_px": (None if not np.isfinite(self.catheter_tip_px).all()
+                                 else [round(float(v), 2) for v in self.catheter_tip_px]),
+             "width_px": round(float(self.width_px), 3), "score": round(float(self.score), 2)}
+        if mm_per_px is not None and self.found:
+            seg = np.linalg.norm(np.diff(self.centerline_px, axis=0), axis=1).sum()
+            d["visible_wire_mm"] = round(float(seg * mm_per_px), 2)
+            d["width_mm"] = round(float(self.width_px * mm_per_px), 3)
+        return d
+
+
+def _not_found(reason: str, timings: dict, score: float = 0.0, tool=None) -> WireDetection:
+    nan2 = np.full(2, np.nan)
+    return WireDetection(False, nan2, np.zeros((0, 2)), nan2, nan2,
+                         np.zeros((0, 2)) if tool is None else tool, float("nan"), score, reason, timings)
+
+
+def to_grey(image: np.ndarray) -> np.ndarray:
+    """(H, W) float32 grey from 8/16-bit or float, grey or BGR/BGRA."""
+    img = np.asarray(image)
+    if img.ndim == 3:
+        if img.shape[2] == 1:
+            img = img[:, :, 0]
+        elif img.shape[2] in (3, 4):
+            code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+            img = cv2.cvtColor(img if img.dtype != np.float64 else img.astype(np.float32), code)
+        else:
+            raise InputError(f"image has {img.shape[2]} channels; expected 1, 3 or 4")
+    if img.ndim != 2 or min(img.shape) < 16:
+        raise InputError(f"image of shape {np.shape(image)} is not a 2D frame of at least 16 x 16 px")
+    return img.astype(np.float32, copy=False)
+
+
+# ---------------------------------------------------------------------------------------
+@njit(cache=True)
+def _bilinear(g, x, y):
+    h, w = g.shape
+    if x < 0.0:
+        x = 0.0
+    if y < 0.0:
+        y = 0.0
+    if x > w - 1.001:
+        x = w - 1.001
+    if y > h - 1.001:
+        y = h - 1.001
+    x0 = int(x)
+    y0 = int(y)
+    fx = x - x0
+    fy = y - y0
+    return ((1 - fx) * (1 - fy) * g[y0, x0] + fx * (1 - fy) * g[y0, x0 + 1]
+            + (1 - fx) * fy * g[y0 + 1, x0] + fx * fy * g[y0 + 1, x0 + 1])
+
+
+# integer offsets of about 2 px in 8 directions (0 .. 157.5 deg)
+_OFFSETS = ((2, 0), (2, 1), (2, 2), (1, 2), (0, 2), (-1, 2), (-2, 2), (-2, 1))
+
+
+def ridge_response(g: np.ndarray) -> np.ndarray:
+    """(H, W) float32 two-sided dark-line response of a smoothed image:
+    max over 8 directions o of min(g(p + o), g(p - o)) - g(p), clamped at 0 (0 at the border)."""
+    h, w = g.shape
+    b = 2
+    c = g[b:h - b, b:w - b]
+    best = None
+    for dx, dy in _OFFSETS:
+        m = cv2.min(g[b + dy:h - b + dy, b + dx:w - b + dx], g[b - dy:h - b - dy, b - dx:w - b - dx])
+        best = m if best is None else cv2.max(best, m)
+    out = np.zeros_like(g)
+    out[b:h - b, b:w - b] = cv2.max(cv2.subtract(best, c), 0.0)
+    return out
+
+
+@njit(cache=True)
+def _longest_path(mask):
+    """Ordered (K, 2) int (row, col) of the longest geodesic path on an 8-connected
+    skeleton mask (two BFS sweeps from an end)."""
+    h, w = mask.shape
+    ys = np.empty(h * w, np.int64)
+    xs = np.empty(h * w, np.int64)
+    n = 0
+    for y in range(h):
+        for x in range(w):
+            if mask[y, x]:
+                ys[n] = y
+                xs[n] = x
+                n += 1
+    if n == 0:
+        return np.zeros((0, 2), np.int64)
+    idx = -np.ones((h, w), np.int64)
+    for i in range(n):
+        idx[ys[i], xs[i]] = i
+    dist = np.empty(n, np.float64)
+    prev = np.empty(n, np.int64)
+    queue = np.empty(n, np.int64)
+    start = 0
+    far = 0
+    for sweep in range(2):
+        for i in range(n):
+            dist[i] = -1.0
+            prev[i] = -1
+        # Dijkstra-lite: BFS in order of insertion with diagonal cost via two passes is
+        # overkill; plain BFS on hops is enough for 1-px skeletons
+        dist[start] = 0.0
+        head = 0
+        tail = 0
+        queue[tail] = start
+        tail += 1
+        while head < tail:
+            i = queue[head]
+            head += 1
+            y, x = ys[i], xs[i]
+            for dy in range(-1, 2):
+                for dx in range(-1, 2):
+                    if dy == 0 and dx == 0:
+                        continue
+                    yy, xx = y + dy, x + dx
+                    if yy < 0 or xx < 0 or yy >= h or xx >= w:
+                        continue
+                    j = idx[yy, xx]
+                    if j < 0 or dist[j] >= 0.0:
+                        continue
+                    dist[j] = dist[i] + (1.4142135 if dx != 0 and dy != 0 else 1.0)
+                    prev[j] = i
+                    queue[tail] = j
+                    tail += 1
+        far = start
+        for i in range(n):
+            if dist[i] > dist[far]:
+                far = i
+        if sweep == 0:
+            start = far
+    k = 0
+    j = far
+    while j >= 0:
+        k += 1
+        j = prev[j]
+    out = np.empty((k, 2), np.int64)
+    j = far
+    for m in range(k):
+        out[k - 1 - m, 0] = ys[j]
+        out[k - 1 - m, 1] = xs[j]
+        j = prev[j]
+    return out
+
+
+@njit(cache=True)
+def _lateral_profiles(img, pts, nrm, half, step, along):
+    """(K, S) samples of img across the path: pts (K,2) x,y, unit normals (K,2); each sample
+    averaged over +-along px along the tangent."""
+    k = pts.shape[0]
+    s = int(2 * half / step) + 1
+    out = np.empty((k, s), np.float64)
+    for i in range(k):
+        tx, ty = -nrm[i, 1], nrm[i, 0]
+        for j in range(s):
+            o = -half + j * step
+            x = pts[i, 0] + o * nrm[i, 0]
+            y = pts[i, 1] + o * nrm[i, 1]
+            acc = 0.0
+            for a in (-along, -0.5 * along, 0.0, 0.5 * along, along):
+                acc += _bilinear(img, x + a * tx, y + a * ty)
+            out[i, j] = acc / 5.0
+    return out
+
+
+@njit(cache=True)
+def _axial_profile(img, p, t, n, s0, s1, step, lat):
+    """Samples along p + s t (s in [s0, s1]), each the mean over lateral offsets +-lat."""
+    m = int((s1 - s0) / step) + 1
+    out = np.empty(m, np.float64)
+    for i in range(m):
+        s = s0 + i * step
+        acc = 0.0
+        cnt = 0
+        o = -lat
+        while o <= lat + 1e-9:
+            acc += _bilinear(img, p[0] + s * t[0] + o * n[0], p[1] + s * t[1] + o * n[1])
+            cnt += 1
+            o += 0.5
+        out[i] = acc / cnt
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+def _noise_scale(g: np.ndarray) -> float:
+    """Robust std of pixel noise of the smoothed working image (from 2nd differences)."""
+    sub = g[4:-4:3, 4:-4:3]
+    lap = sub[1:-1, 2:] + sub[1:-1, :-2] - 2.0 * sub[1:-1, 1:-1]
+    return float(1.4826 * np.median(np.abs(lap))) + 1e-6
+
+
+def _unit_normals(path: np.ndarray, span: int) -> np.ndarray:
+    """(K, 2) unit normals of an ordered (K, 2) x,y path from central differences over span."""
+    k = len(path)
+    i0 = np.clip(np.arange(k) - span, 0, k - 1)
+    i1 = np.clip(np.arange(k) + span, 0, k - 1)
+    t = path[i1] - path[i0]
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
+    return np.stack([-t[:, 1], t[:, 0]], axis=1)
+
+
+def _profile_background(prof: np.ndarray, step: float, inner: float) -> np.ndarray:
+    """(K, S) background under each lateral profile: a per-profile quadratic in the offset
+    fitted to the samples with |offset| >= inner (so a contrast-filled vessel's own curved
+    profile, or a brightness gradient, is not mistaken for the tool)."""
+    k, s = prof.shape
+    off = (np.arange(s) - s // 2) * step
+    out = np.abs(off) >= inner
+    A = np.stack([np.ones(out.sum()), off[out], off[out] ** 2], axis=1)
+    coef, *_ = np.linalg.lstsq(A, prof[:, out].T, rcond=None)        # (3, K)
+    return (np.stack([np.ones(s), off, off ** 2], axis=1) @ coef).T
+
+
+def _profile_stats(prof: np.ndarray, step: float, bg: np.ndarray):
+    """Per profile: (offset of the dark centroid px, FWHM px, depth) against background bg."""
+    k, s = prof.shape
+    dark = bg - prof
+    mid = s // 2
+    core = slice(mid - int(2.5 / step), mid + int(2.5 / step) + 1)
+    depth = dark[:, core].max(axis=1)
+    half = dark >= 0.5 * np.maximum(depth, 1e-9)[:, None]
+    # contiguous run through the centre only (noise dips elsewhere do not count)
+    left = np.cumprod(half[:, mid::-1], axis=1).sum(1)
+    right = np.cumprod(half[:, mid:], axis=1).sum(1)
+    width = np.maximum(left + right - 1, 0) * step
+    idx = np.arange(s)[None, :]
+    run = (idx > mid - left[:, None]) & (idx < mid + right[:, None])
+    off = (np.arange(s) - mid) * step
+    wgt = np.clip(dark, 0, None) * run
+    cen = (wgt * off).sum(1) / np.maximum(wgt.sum(1), 1e-9)
+    return cen, width, depth
+
+
+def _change_point(v: np.ndarray, m: int):
+    """(k, low mean, high mean, high_first) of the best two-segment constant fit of v with
+    segments of at least m samples; k None when v is too short."""
+    n = len(v)
+    if n < 2 * m:
+        return None, 0.0, 0.0, True
+    c1 = np.cumsum(v)
+    c2 = np.cumsum(v * v)
+    k = np.arange(m, n - m + 1)
+    s1a, s2a = c1[k - 1], c2[k - 1]
+    s1b, s2b = c1[-1] - s1a, c2[-1] - s2a
+    sse = (s2a - s1a ** 2 / k) + (s2b - s1b ** 2 / (n - k))
+    i = int(np.argmin(sse))
+    kk = int(k[i])
+    ma, mb = float(s1a[i] / kk), float(s1b[i] / (n - kk))
+    return kk, min(ma, mb), max(ma, mb), ma >= mb
+
+
+def _median_filter_1d(v: np.ndarray, k: int) -> np.ndarray:
+    if len(v) < 3:
+        return v
+    k = min(k | 1, (len(v) // 2) * 2 - 1 if len(v) % 2 == 0 else len(v))
+    pad = np.pad(v, k // 2, mode="edge")
+    win = np.lib.stride_tricks.sliding_window_view(pad, k)
+    return np.median(win, axis=1)
+
+
+def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip_px=None,
+                 params: SegmentParams = SegmentParams()) -> WireDetection:
+    """Find the guidewire in one frame (dark tools on a brighter background).
+
+    image: (H, W) or (H, W, 3|4), 8/16-bit or float. mm_per_px: pixel size at the anatomy
+    (mm); default: the default rig's isocentre pixel scaled to this image width.
+    prior_tip_px: (2,) expected tip (e.g. the tracker's prediction) to choose the tip end
+    when the image alone cannot. Returns WireDetection (found False with a reason).
+    """
+    t0 = time.perf_counter()
+    grey = to_grey(image)
+    h, w = grey.shape
+    if mm_per_px is None:
+        mm_per_px = default_mm_per_px(w)
+    p = params
+    scale = min(1.0, p.work_px / max(h, w))
+    if scale < 1.0:
+        small = cv2.resize(grey, (max(16, round(w * scale)), max(16, round(h * scale))),
+                           interpolation=cv2.INTER_AREA)
+    else:
+        small = grey
+    sx, sy = small.shape[1] / w, small.shape[0] / h
+    work_mmpp = mm_per_px / sx
+    g = cv2.sqrt(np.maximum(small, 0))
+    g = cv2.GaussianBlur(g, (0, 0), p.smooth_sigma)
+    sigma = _noise_scale(g)
+    z = ridge_response(g) * np.float32(1.0 / sigma)
+    t1 = time.perf_counter()
+    low = (z > p.z_low).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(low, connectivity=8)
+    if n <= 1:
+        return _not_found("no line-like structure", {"ridge": (t1 - t0) * 1e3})
+    # score components: need a seed above z_high and enough extent
+    big = np.nonzero((np.maximum(stats[1:, cv2.CC_STAT_WIDTH], stats[1:, cv2.CC_STAT_HEIGHT]) * work_mmpp
+                      >= 0.5 * p.min_length_mm) & (stats[1:, cv2.CC_STAT_AREA] >= 4))[0] + 1
+    best, best_score = -1, 0.0
+    for c in big:
+        x0, y0, ww, hh = stats[c, :4]
+        sl = (slice(y0, y0 + hh), slice(x0, x0 + ww))
+        m = lab[sl] == c
+        zc = z[sl][m]
+        if zc.max() < p.z_high:
+            continue
+        sc = float(zc.sum())
+        if sc > best_score:
+            best, best_score = c, sc
+    t2 = time.perf_counter()
+    if best < 0:
+        return _not_found("no tool above the noise", {"ridge": (t1 - t0) * 1e3, "label": (t2 - t1) * 1e3})
+    comp_full, merged = _link_components(lab, stats, z, best, p)
+    ys, xs = np.nonzero(comp_full)
+    y0, x0 = ys.min(), xs.min()
+    sl = (slice(y0, ys.max() + 1), slice(x0, xs.max() + 1))
+    comp = comp_full[sl]
+    mean_z = float(z[sl][comp].mean())
+    from skimage.morphology import skeletonize
+
+    skel = skeletonize(np.pad(comp, 1))[1:-1, 1:-1]
+    path_rc = _longest_path(skel)
+    t3 = time.perf_counter()
+    timings = {"ridge": (t1 - t0) * 1e3, "label": (t2 - t1) * 1e3, "path": (t3 - t2) * 1e3}
+    if len(path_rc) < 3:
+        return _not_found("tool too short", timings, mean_z)
+    path_w = np.stack([path_rc[:, 1] + x0, path_rc[:, 0] + y0], axis=1).astype(np.float64)
+    path_w = _trim_weak_ends(path_w, cv2.dilate(z, np.ones((3, 3), np.uint8)), p.trim_fraction)
+    length_mm = float(np.linalg.norm(np.diff(path_w, axis=0), axis=1).sum()) * work_mmpp
+    full = np.stack([(path_w[:, 0] + 0.5) / sx - 0.5, (path_w[:, 1] + 0.5) / sy - 0.5], axis=1)
+    if length_mm < p.min_length_mm:
+        return _not_found(f"tool only {length_mm:.1f} mm long", timings, mean_z, full)
+    det = _split_and_refine(grey, full, mm_per_px, prior_tip_px, p, mean_z, timings)
+    timings["refine"] = (time.perf_counter() - t3) * 1e3
+    timings["total"] = (time.perf_counter() - t0) * 1e3
+    return det
+
+
+def _trim_weak_ends(path: np.ndarray, zmax: np.ndarray, frac: float, window: int = 25) -> np.ndarray:
+    """Drop path ends whose ridge response is below `frac` of the strongest running median
+    over the `window` points next to that end (spurs into noise or vessel edges)."""
+    if len(path) < 8:
+        return path
+    zp = zmax[path[:, 1].astype(int), path[:, 0].astype(int)]
+    med = _median_filter_1d(zp, 5)
+    lo, hi = 0, len(path)
+    ref_hi = med[max(0, hi - window):hi].max()
+    while hi - lo > 4 and med[hi - 1] < frac * ref_hi:
+        hi -= 1
+    ref_lo = med[lo:lo + window].max()
+    while hi - lo > 4 and med[lo] < frac * ref_lo:
+        lo += 1
+    return path[lo:hi]
+
+
+def _link_components(lab, stats, z, best, p: SegmentParams, radius: int = 10, rounds: int = 4):
+    """(mask (H, W) bool, merged labels): the tool component joined with strong components
+    whose pixels come within `radius` px of one of its skeleton-free extreme points
+    (bridged by a straight line), so a wire broken by a low-contrast gap stays one path."""
+    h, w = lab.shape
+    mask = (lab == best).astype(np.uint8)
+    merged = {int(best)}
+    for _ in range(rounds):
+        ys, xs = np.nonzero(mask)
+        pts = np.stack([xs, ys], axis=1)
+        # extreme points: farthest from the centroid, then farthest from that one
+        c = pts.mean(0)
+        e1 = pts[np.argmax(((pts - c) ** 2).sum(1))]
+        e2 = pts[np.argmax(((pts - e1) ** 2).sum(1))]
+        grew = False
+        for e in (e1, e2):
+            x0, x1 = max(0, e[0] - radius), min(w, e[0] + radius + 1)
+            y0, y1 = max(0, e[1] - radius), min(h, e[1] + radius + 1)
+            win = lab[y0:y1, x0:x1]
+            best_c, best_s, best_q = -1, 0.0, None
+            for cnd in np.unique(win):
+                cnd = int(cnd)
+                if cnd == 0 or cnd in merged or stats[cnd, cv2.CC_STAT_AREA] < 6:
+                    continue
+                bx, by, bw, bh = stats[cnd, :4]
+                zc = z[by:by + bh, bx:bx + bw][lab[by:by + bh, bx:bx + bw] == cnd]
+                if zc.max() < p.z_high:
+                    continue
+                if zc.sum() > best_s:
+                    wy, wx = np.nonzero(win == cnd)
+                    k = np.argmin((wx + x0 - e[0]) ** 2 + (wy + y0 - e[1]) ** 2)
+                    best_c, best_s, best_q = cnd, float(zc.sum()), (int(wx[k] + x0), int(wy[k] + y0))
+            if best_c > 0:
+                mask[lab == best_c] = 1
+                cv2.line(mask, (int(e[0]), int(e[1])), best_q, 1, 1)
+                merged.add(best_c)
+                grew = True
+        if not grew:
+            break
+    return mask.astype(bool), merged
+
+
+def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, score, timings) -> WireDetection:
+    h, w = grey.shape
+    # resample the path every ~1.5 full-res px
+    seg = np.linalg.norm(np.diff(full, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    m = max(3, int(s[-1] / 1.5) + 1)
+    ss = np.linspace(0, s[-1], m)
+    path = np.stack([np.interp(ss, s, full[:, 0]), np.interp(ss, s, full[:, 1])], axis=1)
+    nrm = _unit_normals(path, 3)
+    step = 0.5
+    prof = _lateral_profiles(grey, np.ascontiguousarray(path), np.ascontiguousarray(nrm),
+                             p.profile_half_full, step, 2.0)
+    o_in = p.catheter_probe_mm / mm_per_px
+    bgp = _profile_background(prof, step, max(o_in + 3.0, p.catheter_max_mm / 2 / mm_per_px + 1.5))
+    cen, width, depth = _profile_stats(prof, step, bgp)
+    ok = depth > 0
+    cen = np.where(ok & (np.abs(cen) < 3.0), cen, 0.0)
+    path = path + cen[:, None] * nrm          # sub-pixel centreline
+    width_s = _median_filter_1d(width, 15)
+    # catheter: still dark at a lateral offset beyond any guidewire's radius on both sides
+    off = (np.arange(prof.shape[1]) - prof.shape[1] // 2) * step
+    ring_l = (off >= -o_in - 0.75) & (off <= -o_in + 0.75)
+    ring_r = (off >= o_in - 0.75) & (off <= o_in + 0.75)
+    dark = bgp - prof
+    side = np.minimum(dark[:, ring_l].mean(1), dark[:, ring_r].mean(1))
+    ratio = _median_filter_1d(side / np.maximum(depth, 1e-9), 5)
+    # one change point (two-segment constant fit): catheter on the high side, wire on the other
+    k_split, lo_mean, hi_mean, cath_first = _change_point(ratio, 4)
+    n = len(path)
+    if k_split is not None and hi_mean > p.catheter_ratio and lo_mean < 0.75 * p.catheter_ratio \
+            and hi_mean - lo_mean > 0.5 * p.catheter_ratio:
+        flip = not cath_first                     # the catheter end is the base
+        k0 = k_split if cath_first else n - k_split
+        has_cath = True
+    elif float(np.median(ratio)) > p.catheter_ratio:
+        return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
+                             path, float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
+    else:                                         # no catheter seen: all wire
+        has_cath, k0 = False, 0
+        if prior_tip_px is not None and np.isfinite(prior_tip_px).all():
+            pr = np.asarray(prior_tip_px, dtype=np.float64)
+            flip = np.linalg.norm(path[0] - pr) < np.linalg.norm(path[-1] - pr)
+        else:
+            def border(q):
+                return min(q[0], q[1], w - 1 - q[0], h - 1 - q[1])
+            flip = border(path[-1]) < border(path[0])
+    if flip:
+        path, width_s, nrm = path[::-1], width_s[::-1], -nrm[::-1]
+    tool = path.copy()
+    cath_tip = path[k0 - 1] if has_cath and k0 > 0 else np.full(2, np.nan)
+    wire = path[k0:]
+    wire_len_mm = float(np.linalg.norm(np.diff(wire, axis=0), axis=1).sum()) * mm_per_px if len(wire) > 1 else 0.0
+    if len(wire) < 3 or wire_len_mm < p.min_wire_mm:
+        return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), cath_tip, tool,
+                             float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
+    wire_width = float(np.median(width_s[k0:]))
+    tip, tdir = _refine_tip(grey, wire, wire_width)
+    if not np.isfinite(tip).all():
+        tip = wire[-1]
+    wire = np.concatenate([wire[:-1], tip[None]])
+    return WireDetection(True, tip, wire, tdir, cath_tip, tool, wire_width, score, "", timings)
+
+
+def _refine_tip(grey: np.ndarray, wire: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel tip: the half-contrast crossing along the wire axis near the path end."""
+    end = wire[-1]
+    k = min(len(wire) - 1, 6)
+    tdir = end - wire[-1 - k]
+    tdir /= max(np.linalg.norm(tdir), 1e-9)
+    nrm = np.array([-tdir[1], tdir[0]])
+    lat = max(0.5, 0.25 * width)
+    prof = _axial_profile(grey, end, tdir, nrm, -14.0, 10.0, 0.25, lat)
+    sgrid = np.arange(len(prof)) * 0.25 - 14.0
+    prof = np.convolve(np.pad(prof, 2, mode="edge"), np.ones(5) / 5, mode="valid")
+    bg = np.median(prof[sgrid >= 5.0])
+    wl = np.median(prof[(sgrid >= -10.0) & (sgrid <= -3.0)])
+    if not bg > wl:
+        return end, tdir
+    half = 0.5 * (bg + wl)
+    # first crossing from dark (wire) to bright (background) moving distally from s = -3
+    i3 = int(np.searchsorted(sgrid, -3.0))
+    idx = np.nonzero(prof[i3:] >= half)[0]
+    if not len(idx) or idx[0] == 0:
+        return end, tdir
+    i = i3 + idx[0] - 1
+    f = (half - prof[i]) / max(prof[i + 1] - prof[i], 1e-9)
+    s_tip = sgrid[i] + 0.25 * float(np.clip(f, 0, 1))
+    return end + s_tip * tdir, tdir
+
+
+def default_mm_per_px(width_px: int) -> float:
+    """The default rig's pixel size at the isocentre, scaled to an image `width_px` wide."""
+    mmpp, w0 = _default_rig_scale()
+    return mmpp * w0 / float(width_px)
+
+
+@lru_cache(maxsize=1)
+def _default_rig_scale() -> tuple[float, int]:
+    from navigator.imaging.carm import load_carm
+
+    carm = load_carm()
+    return carm.mm_per_px_at_isocentre, carm.detector_px[0]
