@@ -1,7 +1,144 @@
-"""Commands of this stage (filled in by the stage's owner)."""
+"""Commands of the closed loop: `run`, `demo`, `replay` and `bench loop`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
 
 import typer
 
+from navigator.errors import InputError
+
+
+def _echo_summary(title: str, s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False)
+    for k, v in s.items():
+        if v is not None and k != "stage_ms":
+            table.add_row(k, str(v))
+    for k, v in (s.get("stage_ms") or {}).items():
+        table.add_row(f"median {k}", f"{v:.2f}")
+    Console().print(table)
+
+
+def run_cmd(
+    anatomy: str = typer.Argument(..., help="Built-in phantom (classic, bovine, vertebral) or mesh path."),
+    target: str = typer.Option(..., "--target", help="lcca or rcca."),
+    source: str = typer.Option("sim", "--source", help="camera:N | video:PATH | images:DIR | dicom:PATH | sim"),
+    robot: str = typer.Option("sim", "--robot", help="serial:PORT | sim | none"),
+    record: Optional[Path] = typer.Option(None, "--record", help="Write a recording directory."),
+    rrd: Optional[Path] = typer.Option(None, "--rrd", help="rerun recording file (default: DIR/run.rrd with --record)."),
+    connect: Optional[str] = typer.Option(None, "--connect", help="Stream to a running rerun viewer (host:port)."),
+    landmarks: Optional[Path] = typer.Option(None, "--landmarks", help="Landmark pixels JSON for a live registration."),
+    faces: Optional[int] = typer.Option(None, "--faces", help="Phantom resolution."),
+    seed: int = typer.Option(0, "--seed"),
+    twin: str = typer.Option("realistic", "--twin", help="Twin losses: realistic or perfect."),
+    open_loop: bool = typer.Option(False, "--open-loop", help="Execute the plan without feedback (the paper's way)."),
+    rotation: str = typer.Option("steered", "--rotation", help="steered or paper (eq. wire_rotation)."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Navigate to a target: plan, register, then command, observe and correct until the goal."""
+    from navigator.app import RunConfig, run_navigation
+    from navigator.twin.rig import TwinSettings
+
+    if rrd is not None and connect is not None:
+        raise InputError("give either --rrd FILE or --connect ADDR, not both")
+    cfg = RunConfig(anatomy=anatomy, faces=faces, target=target, source=source, robot=robot,
+                    record=record, rrd=rrd, connect=connect, landmarks=landmarks, seed=seed,
+                    twin=TwinSettings(losses=twin), closed_loop=not open_loop, rotation=rotation)
+    res = run_navigation(cfg, progress=None if as_json else typer.echo)
+    s = res.summary()
+    if as_json:
+        typer.echo(json.dumps(s))
+    else:
+        _echo_summary(f"{anatomy} -> {target.upper()}", s)
+    if not res.outcome.success:
+        raise typer.Exit(1)
+
+
+def demo_cmd(
+    out: Path = typer.Option(Path("navigator-demo"), "--out", help="Directory for the recording, .rrd and analysis."),
+    target: str = typer.Option("rcca", "--target"),
+    anatomy: str = typer.Option("classic", "--anatomy"),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """The whole loop on the classic phantom to the RCCA with the simulated C-arm and robot
+    (realistic losses): writes a recording, its .rrd and the analysis, prints the numbers."""
+    import time
+
+    from navigator.analysis.cli import run_analysis
+    from navigator.app import RunConfig, run_navigation
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    rec = out / f"{anatomy}-{target.lower()}-{stamp}"
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    res = run_navigation(RunConfig(anatomy=anatomy, target=target, record=rec, seed=seed),
+                         progress=typer.echo)
+    analysis = run_analysis([rec], out=rec / "analysis")
+    s = res.summary()
+    pooled = analysis.summary["pooled"]
+    _echo_summary("navigator demo", s)
+    typer.echo(f"recording:  {rec}")
+    typer.echo(f"rerun log:  {res.rrd}   (open with: rerun {res.rrd})")
+    typer.echo(f"analysis:   {analysis.json_path}  figure: {analysis.figure_path}")
+    typer.echo("tracking error, paper's metric (mm at the isocentre; paper max 0.64): "
+               f"{json.dumps(pooled['tracking_error_mm'])}")
+    typer.echo(f"true 3D error vs the twin's wire (mm): {json.dumps(pooled['true_error_3d_mm'])}")
+    typer.echo(f"wall time {time.monotonic() - t0:.1f} s")
+    if not res.outcome.success:
+        raise typer.Exit(1)
+
+
+def replay_cmd(
+    recording: Path = typer.Argument(..., help="A recording directory."),
+    realtime: bool = typer.Option(False, "--realtime", help="Pace frames at their recorded rate."),
+    rrd: Optional[Path] = typer.Option(None, "--rrd", help="Write a rerun log of the replay."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Re-run perception, tracking and the loop's decisions on recorded frames (robot none)
+    and report where the decisions differ from the recorded ones."""
+    from navigator.replay import replay
+
+    rep = replay(recording, realtime=realtime, rrd=rrd)
+    if as_json:
+        typer.echo(json.dumps(rep))
+    else:
+        typer.echo(f"{rep['decisions']} decisions replayed, {rep['agree']} agree, "
+                   f"{len(rep['differences'])} differ")
+        for d in rep["differences"]:
+            typer.echo(f"  frame {d['frame_index']} step {d['step']}: recorded {d['recorded']} "
+                       f"({d['recorded_reason']}) -> replayed {d['replayed']} ({d['replayed_reason']})")
+    if rep["differences"]:
+        raise typer.Exit(1)
+
+
+def bench_loop_cmd(
+    seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
+    anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies"),
+    targets: str = typer.Option("lcca,rcca", "--targets"),
+    jobs: int = typer.Option(2, "--jobs"),
+    out: Optional[Path] = typer.Option(None, "--out", help="Keep the recordings here."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Closed loop vs open loop (the paper's way) on the digital twin with realistic losses
+    and a 1-2 mm registration error: success, time, tracking error, corrections, latency."""
+    from navigator.loop_bench import print_table, run_bench
+
+    res = run_bench(seeds, [a for a in anatomies.split(",") if a],
+                    [t for t in targets.split(",") if t], jobs, out)
+    if as_json:
+        typer.echo(json.dumps(res))
+    else:
+        print_table(res)
+
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add this stage's commands to the root app and the bench group."""
+    """Add run, demo, replay and bench loop."""
+    app.command("run")(run_cmd)
+    app.command("demo")(demo_cmd)
+    app.command("replay")(replay_cmd)
+    bench.command("loop")(bench_loop_cmd)

@@ -94,7 +94,6 @@ def test_goal_avoid_and_access_on_a_t_junction(tee):
     goal_l, avoid_l = R.goal_faces(tee, "lcca"), R.avoid_faces(tee, "LCCA")
     goal_r, avoid_r = R.goal_faces(tee, "RCCA"), R.avoid_faces(tee, "rcca")
     access = R.access_faces(tee)
-    c = tee.face_centers
     assert len(goal_l) and len(avoid_l) and len(goal_r) and len(avoid_r) and len(access)
     assert not set(goal_l) & set(avoid_l) and not set(goal_r) & set(avoid_r)
     # LCCA goal at the branch tip, RCCA (the other target) avoided when going to LCCA

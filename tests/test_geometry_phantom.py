@@ -56,7 +56,9 @@ def test_contains_agrees_with_trimesh_on_the_classic_phantom(classic):
     # and points on both sides of the wall, 0.05 mm away from it
     Q, F = sample_points(S, 1000, rng)
     P = np.vstack([P, Q + 0.05 * S.normals[F], Q - 0.05 * S.normals[F]])
+    mesh = trimesh.Trimesh(a.vertices, a.faces, process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent, "phantom is not watertight"
     inside = contains_points(S, P)
-    truth = trimesh.Trimesh(a.vertices, a.faces, process=False).contains(P)
+    truth = mesh.contains(P)
     np.testing.assert_array_equal(inside, truth)
     assert not inside[3000:4000].any() and inside[4000:].all()

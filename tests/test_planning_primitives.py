@@ -268,25 +268,28 @@ def test_rays_leaving_through_an_open_end_hit_nothing(tube):
     assert face == -1 and math.isinf(t)
 
 
-# ------------------------------------------------------------ nearest-neighbour grid
-def test_grid_nearest_neighbour_equals_the_linear_scan():
+# ------------------------------------------------------------ nearest-neighbour index
+def test_kd_tree_nearest_neighbour_equals_the_linear_scan():
     rng = np.random.default_rng(11)
-    tri = rng.uniform(-50, 50, size=(10, 3, 3))
-    org, h, dims = rrt.grid_layout(tri, 4.0)
-    pts = np.zeros((3000, 3))
-    head = np.full(int(np.prod(dims)), -1, np.int64)
-    nxt = np.full(3000, -1, np.int64)
-    lo, hi = tri.reshape(-1, 3).min(0), tri.reshape(-1, 3).max(0)
-    for n in range(1, 3000):
-        # a clustered growing tree, queries anywhere in the box (near and far)
-        pts[n - 1] = rng.uniform(lo, lo + (hi - lo) * min(1.0, 0.1 + n / 3000))
-        rrt.grid_insert(head, nxt, org, h, dims, pts, n - 1)
+    lo, hi = np.array([-50.0, -30, -100]), np.array([50.0, 30, 100])
+    N = 3000
+    pts = np.zeros((N, 3))
+    kd = rrt.kd_init(lo, hi, rrt.kd_capacity(N), N)
+    blo, bhi, child, axis, split, head, count, nxt, meta = kd
+    for n in range(1, N):
+        # a growing, clustered tree (with duplicates), queries near and far
+        if n % 50 == 0:
+            pts[n - 1] = pts[n // 2]
+        else:
+            pts[n - 1] = rng.uniform(lo, lo + (hi - lo) * min(1.0, 0.05 + n / N))
+        rrt.kd_insert(blo, bhi, child, axis, split, head, count, nxt, meta, pts, n - 1)
         if n % 37 == 0 or n < 20:
             for _ in range(5):
-                q = rng.uniform(lo, hi)
-                i_g = rrt.nearest_grid(head, nxt, org, h, dims, pts, n, q)
+                q = rng.uniform(lo - 10, hi + 10)
+                i_k = rrt.kd_nearest(blo, bhi, child, axis, split, head, nxt, pts, q)
                 i_l = rrt.nearest_linear(pts, n, q)
-                assert np.linalg.norm(pts[i_g] - q) == np.linalg.norm(pts[i_l] - q)
+                assert np.linalg.norm(pts[i_k] - q) == np.linalg.norm(pts[i_l] - q)
+    assert meta[0] > 100  # the tree did split
 
 
 def test_launch_from_the_inner_wall_of_a_bend_leaves_at_theta_and_meets_the_outer_wall(bend):

@@ -300,6 +300,55 @@ def _flip_slivers(verts: np.ndarray, faces: np.ndarray, rel: float = 1e-6) -> np
     return faces
 
 
+def _unfold(verts: np.ndarray, faces: np.ndarray, max_deg: float = 120.0,
+            rounds: int = 20) -> np.ndarray:
+    """Flip edges between folded face pairs (dihedral > max_deg) when that unfolds them."""
+    from navigator.anatomy.model import face_adjacency
+
+    faces = faces.copy()
+    cos_max = np.cos(np.radians(max_deg))
+
+    def normal(tri):
+        t = verts[list(tri)]
+        c = np.cross(t[1] - t[0], t[2] - t[0])
+        n = np.linalg.norm(c)
+        return c / n if n > 0 else c
+
+    for _ in range(rounds):
+        t = verts[faces]
+        cr = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        nrm = cr / np.maximum(np.linalg.norm(cr, axis=1, keepdims=True), 1e-300)
+        adj = face_adjacency(faces)
+        cos = np.einsum("ij,ikj->ik", nrm, nrm[np.maximum(adj, 0)])
+        bad = np.argwhere((cos < cos_max) & (adj >= 0))
+        if len(bad) == 0:
+            break
+        edges = {}
+        for f_i, (x, y, z) in enumerate(faces):
+            edges[(x, y)] = f_i
+            edges[(y, z)] = f_i
+            edges[(z, x)] = f_i
+        done, changed = set(), False
+        for f_i, k in bad:
+            g = adj[f_i, k]
+            if f_i in done or g in done:
+                continue
+            a, b = faces[f_i, k], faces[f_i, (k + 1) % 3]
+            c = faces[f_i, (k + 2) % 3]
+            d = [v for v in faces[g] if v != a and v != b][0]
+            if (c, d) in edges or (d, c) in edges:
+                continue
+            n1, n2 = normal((c, a, d)), normal((c, d, b))
+            old = min(cos[f_i, k], 1.0)
+            if n1 @ n2 > old + 1e-9 and n1 @ n2 > cos_max:
+                faces[f_i], faces[g] = (c, a, d), (c, d, b)
+                done.update((f_i, g))
+                changed = True
+        if not changed:
+            break
+    return faces
+
+
 def signed_volume(verts: np.ndarray, faces: np.ndarray) -> float:
     """mm^3, positive when the normals point outward."""
     t = verts[faces]
@@ -360,18 +409,49 @@ def taubin_smooth(verts, faces, fixed, iterations: int = 10, lam: float = 0.5,
     return v
 
 
-def cut_caps(verts: np.ndarray, faces: np.ndarray, caps: list[Cap], h: float):
-    """Cut each tube end exactly at its cap plane and close it with a flat fan (mm)."""
+def _beyond_region(faces: np.ndarray, d: np.ndarray, core: np.ndarray) -> np.ndarray:
+    """(F,) bool: faces with a vertex past the plane (d > 0), connected to `core` vertices."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from navigator.anatomy.model import face_adjacency
+
+    past = (d[faces] > 0).any(axis=1)
+    idx = np.nonzero(past)[0]
+    if len(idx) == 0:
+        return past
+    adj = face_adjacency(faces)[idx]
+    pos = np.full(len(faces), -1, dtype=np.int64)
+    pos[idx] = np.arange(len(idx))
+    rows = np.repeat(np.arange(len(idx)), 3)
+    cols = pos[np.maximum(adj.ravel(), 0)]
+    ok = (adj.ravel() >= 0) & (cols >= 0)
+    g = coo_matrix((np.ones(ok.sum()), (rows[ok], cols[ok])), shape=(len(idx), len(idx)))
+    _, lab = connected_components(g, directed=False)
+    seeds = np.unique(lab[core[faces[idx]].any(axis=1)])
+    out = np.zeros(len(faces), dtype=bool)
+    out[idx[np.isin(lab, seeds)]] = True
+    return out
+
+
+def cut_caps(verts: np.ndarray, faces: np.ndarray, caps: list[Cap], h: float,
+             snap: float | None = None):
+    """Cut each tube end exactly at its cap plane and close it with a flat fan (mm).
+
+    Everything past the plane near the cap is removed; vertices within `snap` mm of the
+    plane (default 1e-3 h) are moved onto it first, so no sliver faces appear.
+    """
+    snap = 1e-3 * h if snap is None else snap
     for cap in caps:
         n_v = len(verts)
         allv = verts.copy()
         rel = allv - cap.center
         d = rel @ cap.normal
-        radial = np.linalg.norm(rel - np.outer(d, cap.normal), axis=1)
-        local = (np.abs(d) < 8 * h) & (radial < 1.3 * cap.radius + 3 * h)
-        d[np.abs(d) < 1e-3 * h] = 0.0
+        dist = np.linalg.norm(rel, axis=1)
+        d[np.abs(d) < snap] = 0.0
         allv[d == 0.0] -= np.outer(((allv - cap.center) @ cap.normal)[d == 0.0], cap.normal)
-        fl = local[faces].all(axis=1)
+        # the faces past the plane that are connected to this end (not other vessels)
+        fl = _beyond_region(faces, d, dist < 1.3 * cap.radius + 3 * h)
         fd = d[faces]
         drop = fl & (fd >= 0).all(axis=1)
         split = fl & (fd < 0).any(axis=1) & (fd > 0).any(axis=1)
@@ -465,8 +545,24 @@ def mesh_tubes(tubes: list[Tube], faces: int, h: float | None = None,
         tri = tri[:, ::-1].copy()
     caps = tube_caps(tubes)
     verts = taubin_smooth(verts, tri, np.zeros(len(verts), dtype=bool))
-    verts, tri = cut_caps(verts, tri, caps, h)
-    verts, tri = decimate(verts, tri, faces, caps, h)
+    if faces >= 8000 or len(tri) <= faces:
+        # fine: cut exact caps, then decimate the walls with the rims held
+        verts, tri = cut_caps(verts, tri, caps, h)
+        verts, tri = decimate(verts, tri, faces, caps, h)
+        tri = _unfold(verts, tri)
+    else:
+        # coarse: decimate the ends run on past the caps, then cut the caps; the cut adds
+        # faces, so a second pass aims lower by what the first one added
+        v0, f0 = decimate(verts, tri, max(4 * faces, 12000))
+        for goal in (faces, None):
+            v1, f1 = decimate(v0, f0, goal)
+            v1, f1 = cut_caps(v1, f1, caps, h, snap=0.25 * h)
+            if goal is not None and abs(len(f1) - faces) > 0.02 * faces:
+                v0_goal = max(16, faces - (len(f1) - faces))
+                v1, f1 = decimate(v0, f0, v0_goal)
+                v1, f1 = cut_caps(v1, f1, caps, h, snap=0.25 * h)
+            break
+        verts, tri = v1, _unfold(v1, _flip_slivers(v1, f1))
     verts = np.ascontiguousarray(verts)
     cap_faces = _mark_caps(verts, tri, caps, tol=1e-3 * h, rim=2 * h)
     return verts, np.ascontiguousarray(tri), cap_faces, h

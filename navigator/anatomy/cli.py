@@ -67,7 +67,10 @@ def _print_human(res) -> None:
         d = lab["distance_to_wall_mm"]
         extra = "".join(f", {k.replace('_', ' ')} {lab[k]}" for k in ("radius_mm", "goal_faces",
                                                                       "region_faces") if k in lab)
-        typer.echo(f"  {lab['label']:<17} {len(lab['points'])} points, distance to wall "
+        pts = lab["points"]
+        fmt = lambda p: "(" + ", ".join(f"{x:.1f}" for x in p) + ")"  # noqa: E731
+        where = " ".join(map(fmt, pts)) if len(pts) <= 2 else f"{fmt(pts[0])} .. {fmt(pts[-1])}"
+        typer.echo(f"  {lab['label']:<17} {len(pts)} points {where}, distance to wall "
                    f"{min(d):.1f}-{max(d):.1f} mm, inside {sum(lab['inside'])}/{len(d)}{extra}")
     for f in res.findings:
         color = {"error": typer.colors.RED, "warning": typer.colors.YELLOW}.get(f.severity)

@@ -224,7 +224,7 @@ def inspect(spec: str, annotations: str | None = None, units: str = "mm",
                                   "across; was it already in millimetres?"))
     caps = None
     if keep_largest and len(report.components) > 1:
-        tris, _, removed = V.keep_largest(tris)
+        tris, stored_caps, removed = V.keep_largest(tris, stored_caps)
         findings = [f for f in findings if f.code not in ("components",)]
         findings.append(V.Finding("warning", "kept_largest",
                                   f"{source}: kept the largest component, removed {removed} faces "
@@ -244,7 +244,7 @@ def inspect(spec: str, annotations: str | None = None, units: str = "mm",
                                   f"{len(tris) - n_before - n_caps} filling small holes)"))
     if any(f.severity == "error" and f.code in ("non_finite_vertices", "units") for f in findings):
         return Inspection(None, report, findings)
-    if stored_caps is not None and not keep_largest:
+    if stored_caps is not None:
         caps = stored_caps if caps is None else caps | np.pad(stored_caps, (0, len(caps) - len(stored_caps)))
     elif caps is None:
         caps = (np.zeros(len(tris), bool) if report.open_ends else

@@ -35,6 +35,7 @@ from functools import lru_cache
 import numpy as np
 
 from navigator.anatomy.model import Anatomy
+from navigator.errors import InputError
 
 PHANTOMS = ("classic", "bovine", "vertebral")
 
@@ -99,6 +100,7 @@ class Vessel:
     cap_start: bool
     cap_end: bool
     blend_mm: float
+    head: int = 0  # leading points buried in the parent, used for meshing only
 
 
 def _aorta(asc_mm: float, tilt_deg: float, rho: float, desc_mm: float):
@@ -161,7 +163,8 @@ _DESIGN = {
     "classic": dict(aorta=(45.0, 6.0, 32.0, 200.0),
                     BCA=(62.0, 80.0, 12.0), LCCA=(80.0, 86.0, -6.0), LSA=(98.0, 74.0, -12.0)),
     "bovine": dict(aorta=(45.0, 6.0, 32.0, 200.0),
-                   BCA=(58.0, 62.0, 25.0), LCCA=(58.0, 48.0, -25.0), LSA=(92.0, 56.0, -12.0)),
+                   BCA=(58.0, 62.0, 25.0), LCCA=(58.0, 48.0, -25.0), LSA=(92.0, 56.0, -12.0),
+                   shared_origin=True),
     "vertebral": dict(aorta=(60.0, 2.0, 30.0, 190.0),
                       BCA=(25.0, 35.0, 15.0), LCCA=(58.0, 42.0, -15.0),
                       vertebral=(80.0, 42.0, 20.0), LSA=(100.0, 38.0, -10.0)),
@@ -169,33 +172,35 @@ _DESIGN = {
 _R = dict(BCA=6.0, RCCA=3.5, RSA=4.5, LCCA=3.5, LSA=5.0, vertebral=2.0)
 
 
-def _ostium_blend(name: str) -> float:
-    """mm: fillet width where an arch branch meets the aorta (a funnel-shaped ostium)."""
-    return max(_R[name], 4.0)
+def _ostium_blend(name: str, alpha_deg: float) -> float:
+    """mm: fillet width where an arch branch meets the aorta (a funnel-shaped ostium),
+    wider for acute takeoffs whose downstream crotch is narrow."""
+    return max(_R[name], 4.0) * (1.0 + np.cos(np.radians(alpha_deg)))
 
 
 def _vessels(kind: str) -> list[Vessel]:
     if kind not in _DESIGN:
-        raise ValueError(f"unknown phantom {kind!r}; choose one of {', '.join(PHANTOMS)}")
+        raise InputError(f"unknown phantom {kind!r}; choose one of {', '.join(PHANTOMS)}")
     des = _DESIGN[kind]
     ap, at, ar = _aorta(*des["aorta"])
     out = [Vessel("aorta", ap, at, ar, None, True, True, 0.0)]
 
-    def arch_branch(name, later):
+    def arch_branch(name, later, origin=None):
         beta, alpha, gamma = des[name]
         r = _R[name]
         i = _index_at_angle(at, beta)
-        p0, d, R = _branch_start(ap, at, ar, i, alpha, gamma, r, _ostium_blend(name))
+        p0, d, R = _branch_start(ap, at, ar, i, alpha, gamma, r, _ostium_blend(name, alpha))
+        p0 = p0 if origin is None else origin
         run = _first_run(p0, d, ap[i], R, r, alpha)
         pts, tans = _path(p0, d, [("line", run)] + later)
         return pts, tans, i
 
     # BCA: first run, a turn up-right, to the bifurcation; tapered at its end
-    bca_later = [("turn", _unit(_UP + 0.35 * _RIGHT), 20.0), ("line", 12.0)]
+    bca_later = [("turn", _unit(_UP + 0.35 * _RIGHT), 20.0), ("line", 20.0)]
     bp, bt, _ = arch_branch("BCA", bca_later)
     s = _arclength(bp)
     br = np.interp(s, [0, 0.7 * s[-1], s[-1]], [_R["BCA"], _R["BCA"], _R["RSA"]])
-    out.append(Vessel("BCA", bp, bt, br, "aorta", False, False, _ostium_blend("BCA")))
+    out.append(Vessel("BCA", bp, bt, br, "aorta", False, False, _ostium_blend("BCA", des["BCA"][1])))
     # RCCA and RSA from the BCA's end
     end, tan_end = bp[-1], bt[-1]
     up = _unit(_UP - (_UP @ tan_end) * tan_end)
@@ -213,15 +218,18 @@ def _vessels(kind: str) -> list[Vessel]:
         # rounded start stays out of the fillet
         back = end - tan_end * (r + 0.8 * r)
         pts, tans = np.vstack([back, pts]), np.vstack([tan_end, tans])
-        out.append(Vessel(name, pts, tans, np.full(len(pts), r), "BCA", False, True, 0.8 * r))
+        out.append(Vessel(name, pts, tans, np.full(len(pts), r), "BCA", False, True, 0.8 * r,
+                          head=1))
     # LCCA: up, a little left
-    lp, lt, _ = arch_branch("LCCA", [("turn", _unit(_UP + 0.2 * _LEFT), 40.0), ("line", 85.0)])
+    shared = bp[0] if des.get("shared_origin") else None  # bovine: one ostium with the BCA
+    lp, lt, _ = arch_branch("LCCA", [("turn", _unit(_UP + 0.2 * _LEFT), 40.0), ("line", 85.0)],
+                            origin=shared)
     out.append(Vessel("LCCA", lp, lt, np.full(len(lp), _R["LCCA"]), "aorta", False, True,
                       0.8 * _R["LCCA"]))
     if "vertebral" in des:
         vp, vt, _ = arch_branch("vertebral", [("turn", _unit(_UP + 0.35 * _Y), 40.0), ("line", 70.0)])
         out.append(Vessel("vertebral", vp, vt, np.full(len(vp), _R["vertebral"]), "aorta",
-                          False, True, _ostium_blend("vertebral")))
+                          False, True, _ostium_blend("vertebral", des["vertebral"][1])))
     # LSA: up-left, then turning out laterally to the left arm
     sp, st, _ = arch_branch("LSA", [("turn", _unit(_UP + 0.3 * _LEFT), 30.0), ("line", 15.0),
                                     ("turn", _unit(_LEFT + 0.25 * _UP), 30.0), ("line", 20.0)])
@@ -236,8 +244,16 @@ def _vessels_cached(kind: str) -> tuple[Vessel, ...]:
 
 
 def phantom_centerlines(kind: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """name -> (points (N,3) mm, radii (N,) mm) of every vessel of a phantom ('aorta', ...)."""
-    return {v.name: (v.points.copy(), v.radii.copy()) for v in _vessels_cached(kind)}
+    """name -> (points (N,3) mm, radii (N,) mm) of every vessel of a phantom, ~1 mm apart.
+
+    Names: 'aorta' (aortic root -> distal descending end), 'BCA', 'RCCA', 'RSA', 'LCCA',
+    'LSA' and, for 'vertebral', 'vertebral'; each branch from its origin (arch branches
+    start inside the aortic lumen, RCCA and RSA at the BCA's end) to its distal end.
+    """
+    if kind not in PHANTOMS:
+        raise InputError(f"unknown phantom {kind!r}; choose one of {', '.join(PHANTOMS)}")
+    return {v.name: (v.points[v.head:].copy(), v.radii[v.head:].copy())
+            for v in _vessels_cached(kind)}
 
 
 def _ostium_index(v: Vessel, parent: Vessel) -> int:
@@ -315,12 +331,15 @@ def build_phantom(kind: str, faces: int = 1000) -> Anatomy:
     from navigator.anatomy._implicit import mesh_tubes
 
     if kind not in PHANTOMS:
-        raise ValueError(f"unknown phantom {kind!r}; choose one of {', '.join(PHANTOMS)}")
+        raise InputError(f"unknown phantom {kind!r}; choose one of {', '.join(PHANTOMS)}")
     faces = int(faces)
     if not 200 <= faces <= 2_000_000:
-        raise ValueError(f"faces={faces} out of range: use 200 .. 2000000")
+        raise InputError(f"--faces {faces} is out of range: use 200 .. 2000000 "
+                         f"(default 1000)")
     vs = _vessels_cached(kind)
     r_min = min(float(v.radii.min()) for v in vs)
-    v, f, caps, h = mesh_tubes(_tubes(vs), faces, h_max=min(1.2, 0.45 * r_min))
+    # grid fine enough for the thinnest vessel (coarser when the result is coarse anyway)
+    h_max = min(1.2, (0.6 if faces <= 5000 else 0.45) * r_min)
+    v, f, caps, h = mesh_tubes(_tubes(vs), faces, h_max=h_max)
     marks = _landmarks({x.name: x for x in vs})
     return Anatomy(v, f, marks, caps, name=kind, source=f"phantom:{kind}:faces={faces}")

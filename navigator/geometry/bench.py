@@ -1,7 +1,9 @@
 """Per-query latency of the `fast` (BVH) and `reference` (linear scan) kernels.
 
-Each query is timed as N single calls made from inside a compiled loop (the way the
-planner calls them), divided by N; the Python-to-kernel call overhead is timed separately.
+Each query kind is timed as single calls made from inside a compiled loop (the way the
+planner calls them): chunks of distinct random queries, each run once, time / calls per
+chunk, median over chunks (robust to a busy machine preempting some chunks). The cost of
+one call from Python (boxing the Surface) is timed separately.
 """
 
 from __future__ import annotations
@@ -13,6 +15,11 @@ from numba import njit
 
 QUERIES = ("sample_surface", "closest_point", "ray_first_hit", "contains",
            "adjacent_face_toward")
+
+
+def aim_us(faces: int) -> float:
+    """The latency aim per single query (issue 2): 2 us at ~1k faces, 5 us at ~100k."""
+    return 2.0 if faces <= 10_000 else 5.0
 
 
 def bench_mesh(faces: int):
@@ -42,6 +49,8 @@ def make_queries(S, n: int, seed: int = 0) -> dict:
     D = np.where((D * N).sum(axis=1, keepdims=True) > 0, -D, D)  # into the lumen
     lo, hi = S.bounds
     box = lo + (hi - lo) * rng.random((n, 3))
+    # contains: every other point within 1 mm of the wall, on either side
+    box[1::2] = (P - N * rng.uniform(-1.0, 1.0, (n, 1)))[1::2]
     T = rng.normal(size=(n, 3))
     T -= (T * N).sum(axis=1, keepdims=True) * N
     T /= np.linalg.norm(T, axis=1, keepdims=True)
@@ -130,10 +139,13 @@ def _python_overhead_us(S, q: dict, calls: int = 2000) -> float:
 
     P = q["inner"]
     fast.closest_point(S, P[0])
-    t0 = time.perf_counter()
-    for i in range(calls):
-        fast.closest_point(S, P[i % len(P)])
-    return (time.perf_counter() - t0) / calls * 1e6
+    rates = []
+    for s in range(0, calls, 100):
+        t0 = time.perf_counter()
+        for i in range(s, s + 100):
+            fast.closest_point(S, P[i % len(P)])
+        rates.append((time.perf_counter() - t0) / 100)
+    return float(np.median(rates)) * 1e6
 
 
 def bench_geometry(faces: list[int], queries: int = 20000, seed: int = 0) -> dict:
@@ -160,12 +172,14 @@ def bench_geometry(faces: list[int], queries: int = 20000, seed: int = 0) -> dic
         for name in QUERIES:
             t_fast = _run(name, getattr(fast, name), S, q, queries, 250) * 1e6
             t_ref = _run(name, getattr(reference, name), S, q, n_ref,
-                         max(1, 250_000 // n_faces)) * 1e6
+                         max(1, 50_000 // n_faces)) * 1e6
             rows.append({"query": name, "fast_us": t_fast, "reference_us": t_ref,
                          "ratio": t_ref / t_fast if t_fast > 0 else float("inf"),
+                         "fast_meets_aim": t_fast < aim_us(n_faces),
                          "fast_queries": queries, "reference_queries": n_ref})
         out["meshes"].append({"mesh": kind, "faces_requested": n_target, "faces": n_faces,
                               "wall_faces": int(S.wall.sum()), "bvh_nodes": S.n_nodes,
+                              "aim_us": aim_us(n_faces),
                               "build_s": build_s, "first_build_s": first_build_s,
                               "python_call_overhead_us": _python_overhead_us(S, q),
                               "rows": rows})

@@ -53,16 +53,19 @@ def _print_table(result: dict) -> None:
     for m in result["meshes"]:
         table = Table(title=(f"{m['mesh']}: {m['faces']} faces ({m['wall_faces']} wall), "
                              f"BVH {m['bvh_nodes']} nodes built in {m['build_s'] * 1e3:.1f} ms"),
-                      caption="us per single call from a compiled loop; fast = BVH, "
-                              "ref = linear scan over all faces (the paper's way)")
+                      caption="us per single call from a compiled loop (median over chunks "
+                              "of distinct queries); fast = BVH, ref = linear scan over all "
+                              "faces (the paper's way); aim for the fast backend")
         table.add_column("query", no_wrap=True)
         table.add_column("fast us", justify="right")
         table.add_column("ref us", justify="right")
         table.add_column("ref/fast", justify="right")
+        table.add_column(f"< {m['aim_us']:g} us", justify="center")
         table.add_column("calls fast/ref", justify="right")
         for r in m["rows"]:
             table.add_row(r["query"], f"{r['fast_us']:.3f}", f"{r['reference_us']:.2f}",
-                          f"{r['ratio']:.1f}x", f"{r['fast_queries']} / {r['reference_queries']}")
+                          f"{r['ratio']:.1f}x", "yes" if r["fast_meets_aim"] else "NO",
+                          f"{r['fast_queries']} / {r['reference_queries']}")
         console.print(table)
         console.print(f"one fast.closest_point call from Python (boxing the Surface): "
                       f"{m['python_call_overhead_us']:.2f} us")

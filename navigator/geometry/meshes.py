@@ -19,8 +19,8 @@ def capped_tube(faces: int = 1000, length_mm: float = 100.0, radius_mm: float = 
     The wall is a grid of n_theta x n_z quads of roughly square shape; each cap is a fan
     of n_theta triangles around its centre, marked in `cap_faces`.
     """
-    nt = max(3, int(round(math.sqrt(faces / (2.0 * length_mm / (2.0 * math.pi * radius_mm)
-                                               + 2.0 / max(1.0, math.sqrt(faces)))))))
+    # faces ~ 2 nt nz (wall) + 2 nt (caps) with square quads: nz ~ nt L / (2 pi R)
+    nt = max(3, int(round(math.sqrt(faces * math.pi * radius_mm / length_mm))))
     nz = max(1, int(round((faces - 2 * nt) / (2 * nt))))
     ang = 2.0 * math.pi * np.arange(nt) / nt
     z = np.linspace(0.0, length_mm, nz + 1)

@@ -68,8 +68,12 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
     from navigator.imaging.segment import segment_wire
     from navigator.tracking import TipTracker, rts_smooth_track
 
+    import cv2
+
+    cv2.setNumThreads(1)      # one core per frame, as budgeted
     base = load_carm()
     groups: dict[str, _Acc] = {}
+    failures: list[dict] = []
     times = {"render": [], "segment": [], "track": [], "ridge": [], "label": [], "path": [], "refine": []}
     t_start = time.perf_counter()
     seq_i = 0
@@ -107,7 +111,7 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
                     tracker = TipTracker(dim=2, meas_std=0.7, accel_std=400.0, lost_after_s=0.5)
                     ts, dets, truths = [], [], []
                     for k, pose in enumerate(poses):
-                        fseed = hash((kind, target, noise, roadmap, k, seed)) & 0x7FFFFFFF
+                        fseed = _seed(kind, target, noise, roadmap, k, seed)
                         t0 = time.perf_counter()
                         img, truth = rend.render(pose.guidewire, pose.catheter, r_wire, r_cath, roadmap=roadmap,
                                                  noise=noise, seed=fseed)
@@ -129,12 +133,16 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
                         if not truth.tip_visible:
                             continue
                         acc.visible += 1
+                        where = {"phantom": kind, "target": target, "condition": key, "frame": k,
+                                 "insertion_mm": round(float(ins[k]), 1)}
                         if not det.found:
+                            failures.append({**where, "kind": "miss", "reason": det.reason})
                             continue
                         acc.found += 1
                         err = float(np.linalg.norm(det.tip_px - truth.tip_px))
                         if err * mmpp > 2.0:
                             acc.gross += 1
+                            failures.append({**where, "kind": "gross", "error_mm": round(err * mmpp, 2)})
                         acc.tip_px.append(err)
                         if st.status == "tracking" or st.status == "coasting":
                             acc.track_px.append(float(np.linalg.norm(st.position - truth.tip_px)))
@@ -147,16 +155,28 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
                     ok = np.isfinite(sm).all(1) & np.isfinite(tr_arr).all(1)
                     acc.smooth_px.extend(np.linalg.norm(sm[ok] - tr_arr[ok], axis=1).tolist())
                     for k, pose in enumerate(free):
-                        fseed = hash((kind, target, noise, roadmap, "free", k, seed)) & 0x7FFFFFFF
+                        fseed = _seed(kind, target, noise, roadmap, "free", k, seed)
                         gw = None if pose is None else pose.guidewire
                         ct = None if pose is None else pose.catheter
                         img, truth = rend.render(gw, ct, r_wire, r_cath, roadmap=roadmap, noise=noise, seed=fseed)
                         det = segment_wire(img, mmpp)
                         acc.free += 1
                         acc.false += int(det.found)
+                        if det.found:
+                            failures.append({"phantom": kind, "target": target, "condition": key, "frame": k,
+                                             "kind": "false", "tools": pose is not None})
                     if progress is not None:
                         progress(f"{kind} {target} {key} {tool_label}: {acc.found}/{acc.visible} found")
-    return _summarise(groups, times, mmpp, size, frames, time.perf_counter() - t_start)
+    res = _summarise(groups, times, mmpp, size, frames, time.perf_counter() - t_start)
+    res["failures"] = failures
+    return res
+
+
+def _seed(*parts) -> int:
+    """A stable per-frame seed (Python's hash() of strings changes between runs)."""
+    import zlib
+
+    return zlib.crc32(repr(parts).encode()) & 0x7FFFFFFF
 
 
 def _inside(px: np.ndarray, w: int, h: int) -> np.ndarray:

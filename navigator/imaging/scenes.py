@@ -94,9 +94,11 @@ def bent_tip(path: np.ndarray, tip_length_mm: float, bend_deg: float, roll_deg: 
 def tool_pose(path: np.ndarray, insertion_mm: float, gap_mm: float = 25.0, tip_length_mm: float = 12.0,
               bend_deg: float = 35.0, roll_deg: float = 0.0) -> ToolPose:
     """Wire inserted `insertion_mm` along `path` (1 mm samples), pre-bent tip; catheter ends
-    `gap_mm` behind the wire tip (gap <= 0: catheter tip at or beyond the wire tip, wire hidden)."""
+    `gap_mm` behind the wire tip (gap <= 0: catheter tip at or beyond the wire tip, wire hidden).
+    Only the part of the tip outside the catheter is bent (the catheter straightens the rest)."""
     n = int(np.clip(round(insertion_mm), 2, len(path)))
-    wire = bent_tip(path[:n], tip_length_mm, bend_deg, roll_deg)
+    free = float(np.clip(gap_mm, 0.0, tip_length_mm))
+    wire = path[:n] if free <= 0.5 else bent_tip(path[:n], free, bend_deg * free / tip_length_mm, roll_deg)
     m = int(np.clip(round(insertion_mm - gap_mm), 2, len(path)))
     cath = path[:m]
     return ToolPose(guidewire=wire, catheter=cath)

@@ -275,8 +275,8 @@ def _profile_background(prof: np.ndarray, step: float, inner: float) -> np.ndarr
     off = (np.arange(s) - s // 2) * step
     out = np.abs(off) >= inner
     A = np.stack([np.ones(out.sum()), off[out], off[out] ** 2], axis=1)
-    coef, *_ = np.linalg.lstsq(A, prof[:, out].T, rcond=None)        # (3, K)
-    return (np.stack([np.ones(s), off, off ** 2], axis=1) @ coef).T
+    proj = np.stack([np.ones(s), off, off ** 2], axis=1) @ np.linalg.pinv(A)   # (S, n_out), small
+    return prof[:, out] @ proj.T
 
 
 def _profile_stats(prof: np.ndarray, step: float, bg: np.ndarray):
@@ -297,6 +297,22 @@ def _profile_stats(prof: np.ndarray, step: float, bg: np.ndarray):
     wgt = np.clip(dark, 0, None) * run
     cen = (wgt * off).sum(1) / np.maximum(wgt.sum(1), 1e-9)
     return cen, width, depth
+
+
+def _base_is_last(path: np.ndarray, w: int, h: int, prior_tip_px, near_px: float) -> bool:
+    """Without a catheter: the base is the end entering from the image border; else the end
+    farther from the prior tip (when the prior is near one end); else the end nearer a border."""
+    def border(q):
+        return min(q[0], q[1], w - 1 - q[0], h - 1 - q[1])
+    b0, b1 = border(path[0]), border(path[-1])
+    if min(b0, b1) < 16.0 and abs(b0 - b1) > 16.0:
+        return b1 < b0
+    if prior_tip_px is not None and np.isfinite(prior_tip_px).all():
+        pr = np.asarray(prior_tip_px, dtype=np.float64)
+        d0, d1 = np.linalg.norm(path[0] - pr), np.linalg.norm(path[-1] - pr)
+        if min(d0, d1) < near_px:
+            return d0 < d1
+    return b1 < b0
 
 
 def _change_point(v: np.ndarray, m: int):
@@ -375,11 +391,10 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
     t2 = time.perf_counter()
     if best < 0:
         return _not_found("no tool above the noise", {"ridge": (t1 - t0) * 1e3, "label": (t2 - t1) * 1e3})
-    comp_full, merged = _link_components(lab, stats, z, best, p)
-    ys, xs = np.nonzero(comp_full)
-    y0, x0 = ys.min(), xs.min()
-    sl = (slice(y0, ys.max() + 1), slice(x0, xs.max() + 1))
-    comp = comp_full[sl]
+    comp_full, box, merged = _link_components(lab, stats, z, best, p)
+    x0, y0 = box[0], box[1]
+    sl = (slice(box[1], box[3]), slice(box[0], box[2]))
+    comp = comp_full[sl].astype(bool)
     mean_z = float(z[sl][comp].mean())
     from skimage.morphology import skeletonize
 
@@ -420,15 +435,17 @@ def _trim_weak_ends(path: np.ndarray, zmax: np.ndarray, frac: float, window: int
 
 def _link_components(lab, stats, z, best, p: SegmentParams, radius: int = 10, rounds: int = 4):
     """(mask (H, W) bool, merged labels): the tool component joined with strong components
-    whose pixels come within `radius` px of one of its skeleton-free extreme points
-    (bridged by a straight line), so a wire broken by a low-contrast gap stays one path."""
+    that come within `radius` px of one of its extreme points (bridged by a straight line),
+    so a wire broken by a low-contrast gap stays one path. Works on bounding-box crops."""
     h, w = lab.shape
-    mask = (lab == best).astype(np.uint8)
     merged = {int(best)}
+    bx, by, bw, bh = stats[best, :4]
+    box = [bx, by, bx + bw, by + bh]
+    mask = np.zeros((h, w), np.uint8)
+    mask[by:by + bh, bx:bx + bw] = lab[by:by + bh, bx:bx + bw] == best
     for _ in range(rounds):
-        ys, xs = np.nonzero(mask)
-        pts = np.stack([xs, ys], axis=1)
-        # extreme points: farthest from the centroid, then farthest from that one
+        ys, xs = np.nonzero(mask[box[1]:box[3], box[0]:box[2]])
+        pts = np.stack([xs + box[0], ys + box[1]], axis=1)
         c = pts.mean(0)
         e1 = pts[np.argmax(((pts - c) ** 2).sum(1))]
         e2 = pts[np.argmax(((pts - e1) ** 2).sum(1))]
@@ -442,8 +459,8 @@ def _link_components(lab, stats, z, best, p: SegmentParams, radius: int = 10, ro
                 cnd = int(cnd)
                 if cnd == 0 or cnd in merged or stats[cnd, cv2.CC_STAT_AREA] < 6:
                     continue
-                bx, by, bw, bh = stats[cnd, :4]
-                zc = z[by:by + bh, bx:bx + bw][lab[by:by + bh, bx:bx + bw] == cnd]
+                cx, cy, cw, ch = stats[cnd, :4]
+                zc = z[cy:cy + ch, cx:cx + cw][lab[cy:cy + ch, cx:cx + cw] == cnd]
                 if zc.max() < p.z_high:
                     continue
                 if zc.sum() > best_s:
@@ -451,13 +468,16 @@ def _link_components(lab, stats, z, best, p: SegmentParams, radius: int = 10, ro
                     k = np.argmin((wx + x0 - e[0]) ** 2 + (wy + y0 - e[1]) ** 2)
                     best_c, best_s, best_q = cnd, float(zc.sum()), (int(wx[k] + x0), int(wy[k] + y0))
             if best_c > 0:
-                mask[lab == best_c] = 1
+                cx, cy, cw, ch = stats[best_c, :4]
+                mask[cy:cy + ch, cx:cx + cw] |= (lab[cy:cy + ch, cx:cx + cw] == best_c).astype(np.uint8)
                 cv2.line(mask, (int(e[0]), int(e[1])), best_q, 1, 1)
+                box = [min(box[0], cx, e[0]), min(box[1], cy, e[1]), max(box[2], cx + cw, e[0] + 1),
+                       max(box[3], cy + ch, e[1] + 1)]
                 merged.add(best_c)
                 grew = True
         if not grew:
             break
-    return mask.astype(bool), merged
+    return mask, box, merged
 
 
 def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, score, timings) -> WireDetection:
@@ -499,13 +519,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
                              path, float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
     else:                                         # no catheter seen: all wire
         has_cath, k0 = False, 0
-        if prior_tip_px is not None and np.isfinite(prior_tip_px).all():
-            pr = np.asarray(prior_tip_px, dtype=np.float64)
-            flip = np.linalg.norm(path[0] - pr) < np.linalg.norm(path[-1] - pr)
-        else:
-            def border(q):
-                return min(q[0], q[1], w - 1 - q[0], h - 1 - q[1])
-            flip = border(path[-1]) < border(path[0])
+        flip = _base_is_last(path, w, h, prior_tip_px, 15.0 / mm_per_px)
     if flip:
         path, width_s, nrm = path[::-1], width_s[::-1], -nrm[::-1]
     tool = path.copy()

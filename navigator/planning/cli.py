@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -79,7 +80,7 @@ def plan_cmd(
                 typer.echo(f"  {what}: {f}")
     if not p.success:
         typer.secho(f"no path: {p.reason}", err=True, fg=typer.colors.RED)
-        raise typer.Exit(1)
+        sys.exit(1)  # (typer.Exit's code is dropped by the root app's standalone_mode=False)
 
 
 def tools_check_cmd(
@@ -146,8 +147,6 @@ def bench_planner_cmd(
     as_json: bool = typer.Option(False, "--json", help="print the JSON summary"),
 ) -> None:
     """Success rate vs iterations over random starts (paper, section V-A), fast vs reference."""
-    import sys
-
     from navigator.planning.bench import PAPER, run_bench
 
     an = tuple(a.strip() for a in anatomies.split(",") if a.strip())
@@ -165,7 +164,7 @@ def bench_planner_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    con = Console()
+    con = Console(width=max(Console().width, 120))
     tab = Table(title=f"planner: {trials} trials x {iterations} iterations "
                       f"(paper: {PAPER['ms_per_iteration']} ms/iteration, 100% within "
                       f"{PAPER['iterations_to_100pct_worst']} it / {PAPER['seconds_to_100pct_worst']} s)")

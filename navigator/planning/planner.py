@@ -31,8 +31,7 @@ class PlannerParams:
     radius around the target's distal landmark (None: the local vessel radius);
     kappa: "fold" (u . (n_adj - n_near), default) or "printed" (u . (n_near x n_adj));
     launch_angle: "deviation" (theta from the catheter axis, default) or "interior"
-    (the printed constraint); use_catheter: allow the angled-catheter launch;
-    nn_cell_mm: cell of the q_near grid (None: automatic).
+    (the printed constraint); use_catheter: allow the angled-catheter launch.
     """
 
     delta_mm: float = 3.0
@@ -44,7 +43,6 @@ class PlannerParams:
     kappa: str = "fold"
     launch_angle: str = "deviation"
     use_catheter: bool = True
-    nn_cell_mm: float | None = None
 
     def validate(self) -> "PlannerParams":
         bad = []
@@ -96,7 +94,7 @@ class PlannerTree:
 
 
 class _Context:
-    """Per-anatomy cached surface, masks and grid layout (built once, reused on replans)."""
+    """Per-anatomy cached surface and goal/avoid masks (built once, reused on replans)."""
 
     def __init__(self, anatomy):
         from navigator.geometry.surface import build_surface
@@ -141,13 +139,6 @@ def context(anatomy) -> _Context:
     return ctx
 
 
-def auto_cell_mm(S, delta_mm: float) -> float:
-    """q_near grid cell: about 2 glide steps, at most ~64k cells over the mesh box."""
-    ext = S.tri.reshape(-1, 3).max(axis=0) - S.tri.reshape(-1, 3).min(axis=0)
-    vol = float(np.prod(np.maximum(ext, 1.0)))
-    return max(2.0 * delta_mm, (vol / 65536.0) ** (1.0 / 3.0), 0.5)
-
-
 def _target_name(target: str) -> str:
     from navigator.anatomy.model import TARGETS, canonical_label
 
@@ -188,11 +179,8 @@ def grow_tree(S, goal, avoid, root, params: PlannerParams, backend: str = "fast"
         q0, f0, n0_, v0 = root
         T.pts[0], T.face[0], T.nrm[0], T.vdir[0] = q0, f0, n0_, v0
         T.prim[0] = P.START
-    cell = params.nn_cell_mm or auto_cell_mm(S, params.delta_mm)
-    org, h, dims = rrt.grid_layout(S.tri, cell)
-    ncell = int(np.prod(dims)) if not use_ref else 1
-    head = np.full(ncell, -1, np.int64)
-    nxt = np.full(len(T.pts), -1, np.int64)
+    allv = S.tri.reshape(-1, 3)
+    kd_lo, kd_hi = allv.min(axis=0) - 1.0, allv.max(axis=0) + 1.0
     args = (S, use_ref, goal, avoid, float(params.delta_mm),
             math.cos(math.radians(params.tau_bend_deg)), math.radians(params.theta_deg),
             P.KAPPA_PRINTED if params.kappa == "printed" else P.KAPPA_FOLD,
@@ -200,14 +188,13 @@ def grow_tree(S, goal, avoid, root, params: PlannerParams, backend: str = "fast"
             bool(params.use_catheter))
     if backend not in _WARM:  # compile / load from cache outside the timed call
         rrt.grow(*args, 0, 0, T.pts.copy(), T.nrm.copy(), T.face.copy(), T.parent.copy(),
-                 T.prim.copy(), T.vdir.copy(), T.tip.copy(), T.n, head.copy(), nxt.copy(),
-                 org, h, dims)
+                 T.prim.copy(), T.vdir.copy(), T.tip.copy(), T.n, kd_lo, kd_hi)
         _WARM.add(backend)
     # a continued tree draws a different stream: seed + (number of continuations) * 1e6
     seed = int(params.seed) + 1_000_003 * T.rng_calls
     t0 = time.perf_counter()
     st = rrt.grow(*args, N_more, seed, T.pts, T.nrm, T.face, T.parent, T.prim, T.vdir,
-                  T.tip, T.n, head, nxt, org, h, dims)
+                  T.tip, T.n, kd_lo, kd_hi)
     dt = time.perf_counter() - t0
     T.n = int(st[rrt.ST_NODES])
     return T, st, dt
@@ -229,11 +216,13 @@ def root_direction(axis: np.ndarray, n_init: np.ndarray) -> np.ndarray:
 
 def plan(anatomy, target: str, start_point=None, start_direction=None,
          params: PlannerParams = PlannerParams(), backend: str = "fast",
-         tree: PlannerTree | None = None, catheter: str | None = None) -> Plan:
+         tree: PlannerTree | None = None, catheter: str | None = None,
+         snap_mm: float = 1.0) -> Plan:
     """Plan a path from a start point (mm, in the lumen) to `target` ("LCCA" / "RCCA").
 
     start_point / start_direction (mm / unit): the wire tip and its axis; the start node is
-    the first wall contact along that axis (a point on the wall within 3 mm snaps to it).
+    the first wall contact along that axis; a tip within `snap_mm` of the wall is already in
+    contact and snaps to the closest wall point (replanning from an observed tip).
     None: the anatomy's 'start' landmark, else the descending aorta landmark, along the
     vessel axis towards the arch. Deterministic for params.seed. `catheter` only labels the
     plan (theta comes from params). Returns a Plan; success False with `reason` when no
@@ -259,7 +248,7 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
         else:
             sd = np.asarray(start_direction, dtype=np.float64)
     sd = sd / np.linalg.norm(sd)
-    q0, f0, n0 = start_node(S, sp, sd, backend=backend)
+    q0, f0, n0 = start_node(S, sp, sd, backend=backend, snap_mm=snap_mm)
     v0 = root_direction(sd, n0)
     p_key = asdict(replace(params, max_iterations=0, seed=0))
     key = (id(anatomy), tgt, tuple(np.round(q0, 9)), tuple(np.round(sd, 9)),
@@ -284,7 +273,10 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
                   f"failed the bend check, {int(st[rrt.ST_AVOID])} landed in avoid regions, "
                   f"{int(st[rrt.ST_NO_HIT])} rays left the anatomy); raise --max-iterations, "
                   "try another seed or catheter")
-        if int(st[rrt.ST_GLIDE] + st[rrt.ST_REBOUND] + st[rrt.ST_LAUNCH]) == 0 and params.max_iterations > 0:
+        if avoid[f0]:
+            reason = (f"the start contact {np.round(q0, 1).tolist()} lies in an avoid region "
+                      f"(a branch not on the way to {tgt}); start from the aorta") + "; " + reason
+        elif int(st[rrt.ST_GLIDE] + st[rrt.ST_REBOUND] + st[rrt.ST_LAUNCH]) == 0 and params.max_iterations > 0:
             reason = (f"the tree never grew from the start node {np.round(q0, 1).tolist()}: every "
                       "sample failed the bend check or left the anatomy; check the start "
                       "direction points along the vessel")

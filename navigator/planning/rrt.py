@@ -2,7 +2,7 @@
 
 `grow` runs every iteration in numba (no Python per iteration). The geometry backend is a
 flag: `use_reference=False` calls `navigator.geometry.fast` (spatial index) and finds
-q_near in an incremental uniform grid; `use_reference=True` calls
+q_near in an incremental bucket k-d tree; `use_reference=True` calls
 `navigator.geometry.reference` (linear scans) and finds q_near by a linear scan over the
 tree, as the paper did. Both follow exactly the same algorithm and, for a seed, draw the
 same random numbers, so they build the same tree.
@@ -94,94 +94,128 @@ def nearest_linear(pts, n, q):
     return best
 
 
-@njit(cache=True)
-def grid_cell(org, h, dims, p):
-    """(ix, iy, iz) of point p, clamped to the grid."""
-    ix = min(max(int((p[0] - org[0]) / h), 0), dims[0] - 1)
-    iy = min(max(int((p[1] - org[1]) / h), 0), dims[1] - 1)
-    iz = min(max(int((p[2] - org[2]) / h), 0), dims[2] - 1)
-    return ix, iy, iz
+# q_near index (fast path): a bucket k-d tree over the mesh box, grown one node at a time.
+# A leaf holding more than KD_BUCKET nodes splits at the middle of its box's longest side
+# (space split, not data split: no rebalancing, depth bounded by the box size). A query
+# visits boxes nearest-first and prunes those farther than the best node found; far
+# queries (samples in branches the tree has not reached) prune whole empty boxes, which a
+# uniform grid cannot (measured 1.7 us vs 3.0 us per query at 18k nodes, classic phantom).
+KD_BUCKET = 12
 
 
 @njit(cache=True)
-def grid_insert(head, nxt, org, h, dims, pts, i):
-    ix, iy, iz = grid_cell(org, h, dims, pts[i])
-    c = (ix * dims[1] + iy) * dims[2] + iz
+def kd_capacity(n_nodes):
+    """Number of k-d cells to preallocate for a tree of up to n_nodes."""
+    return 4 * n_nodes // KD_BUCKET + 64
+
+
+
+@njit(cache=True)
+def kd_init(lo, hi, K, N):
+    """Arrays of an empty bucket k-d tree over the box [lo, hi] with room for K cells."""
+    blo = np.zeros((K, 3))
+    bhi = np.zeros((K, 3))
+    blo[0] = lo
+    bhi[0] = hi
+    child = np.full(K, -1, np.int64)
+    axis = np.zeros(K, np.int64)
+    split = np.zeros(K)
+    head = np.full(K, -1, np.int64)
+    count = np.zeros(K, np.int64)
+    nxt = np.full(N, -1, np.int64)
+    meta = np.ones(1, np.int64)  # meta[0] = cells in use
+    return blo, bhi, child, axis, split, head, count, nxt, meta
+
+@njit(cache=True)
+def kd_insert(blo, bhi, child, axis, split, head, count, nxt, meta, pts, i):
+    c = 0
+    while child[c] >= 0:
+        c = child[c] + (1 if pts[i, axis[c]] >= split[c] else 0)
     nxt[i] = head[c]
     head[c] = i
-
+    count[c] += 1
+    if count[c] > KD_BUCKET and meta[0] + 2 <= child.shape[0]:
+        ax = 0; ext = bhi[c, 0] - blo[c, 0]
+        for a in range(1, 3):
+            e = bhi[c, a] - blo[c, a]
+            if e > ext:
+                ext = e
+                ax = a
+        if ext < 1e-6:
+            return
+        s = 0.5 * (blo[c, ax] + bhi[c, ax])
+        c0 = meta[0]
+        meta[0] += 2
+        for a in range(3):
+            blo[c0, a] = blo[c, a]
+            bhi[c0, a] = bhi[c, a]
+            blo[c0 + 1, a] = blo[c, a]
+            bhi[c0 + 1, a] = bhi[c, a]
+        bhi[c0, ax] = s
+        blo[c0 + 1, ax] = s
+        j = head[c]
+        while j >= 0:
+            nj = nxt[j]
+            d = c0 + (1 if pts[j, ax] >= s else 0)
+            nxt[j] = head[d]
+            head[d] = j
+            count[d] += 1
+            j = nj
+        head[c] = -1
+        count[c] = 0
+        axis[c] = ax
+        split[c] = s
+        child[c] = c0
 
 @njit(cache=True)
-def _scan_cell(head, nxt, pts, c, q, best, bd2):
-    i = head[c]
-    while i >= 0:
-        dx = pts[i, 0] - q[0]
-        dy = pts[i, 1] - q[1]
-        dz = pts[i, 2] - q[2]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 < bd2 or (d2 == bd2 and i < best):
-            bd2 = d2
-            best = i
-        i = nxt[i]
-    return best, bd2
-
+def _box_d2(blo, bhi, c, q):
+    d2 = 0.0
+    for a in range(3):
+        if q[a] < blo[c, a]:
+            t = blo[c, a] - q[a]
+            d2 += t * t
+        elif q[a] > bhi[c, a]:
+            t = q[a] - bhi[c, a]
+            d2 += t * t
+    return d2
 
 @njit(cache=True)
-def nearest_grid(head, nxt, org, h, dims, pts, n, q):
-    """Exact nearest of pts[:n] to q: Chebyshev rings of grid cells around q's cell.
-
-    Stops when the ring's lower distance bound exceeds the best distance; falls back to a
-    linear scan once more cells were visited than there are nodes (a far query on a small
-    tree), so a query never costs much more than min(cells needed, n).
-    """
-    cx, cy, cz = grid_cell(org, h, dims, q)
-    # distance from q to the faces of its own cell: ring r is at least (r-1)h + m away
-    m = math.inf
-    for ax, c in ((0, cx), (1, cy), (2, cz)):
-        o = q[ax] - (org[ax] + c * h)
-        o = min(max(o, 0.0), h)
-        m = min(m, o, h - o)
+def kd_nearest(blo, bhi, child, axis, split, head, nxt, pts, q):
+    """Exact nearest of the inserted points to q (ties: lowest index)."""
+    stack = np.empty(128, np.int64)
+    sd = np.empty(128)
+    sp = 1
+    stack[0] = 0
+    sd[0] = 0.0
     best = -1
     bd2 = math.inf
-    visited = 0
-    rmax = max(dims[0], max(dims[1], dims[2]))
-    for r in range(rmax + 1):
-        if best >= 0 and r >= 1:
-            lb = (r - 1) * h + m
-            if lb * lb > bd2:
-                break
-        x0 = max(cx - r, 0)
-        x1 = min(cx + r, dims[0] - 1)
-        y0 = max(cy - r, 0)
-        y1 = min(cy + r, dims[1] - 1)
-        z0 = max(cz - r, 0)
-        z1 = min(cz + r, dims[2] - 1)
-        for ix in range(x0, x1 + 1):
-            xface = ix == cx - r or ix == cx + r
-            for iy in range(y0, y1 + 1):
-                yface = iy == cy - r or iy == cy + r
-                base = (ix * dims[1] + iy) * dims[2]
-                if xface or yface:
-                    for iz in range(z0, z1 + 1):
-                        best, bd2 = _scan_cell(head, nxt, pts, base + iz, q, best, bd2)
-                    visited += z1 - z0 + 1
-                else:
-                    if cz - r >= 0:
-                        best, bd2 = _scan_cell(head, nxt, pts, base + cz - r, q, best, bd2)
-                    if cz + r <= dims[2] - 1 and r > 0:
-                        best, bd2 = _scan_cell(head, nxt, pts, base + cz + r, q, best, bd2)
-                    visited += 2
-        if visited > n + 64:
-            return nearest_linear(pts, n, q)
+    while sp > 0:
+        sp -= 1
+        c = stack[sp]
+        if sd[sp] > bd2:
+            continue
+        if child[c] < 0:
+            j = head[c]
+            while j >= 0:
+                dx = pts[j, 0] - q[0]
+                dy = pts[j, 1] - q[1]
+                dz = pts[j, 2] - q[2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < bd2 or (d2 == bd2 and j < best):
+                    bd2 = d2
+                    best = j
+                j = nxt[j]
+            continue
+        c0 = child[c]
+        near = c0 + (1 if q[axis[c]] >= split[c] else 0)
+        far = c0 + c0 + 1 - near
+        df = _box_d2(blo, bhi, far, q)
+        if df <= bd2 and sp < 127:
+            stack[sp] = far; sd[sp] = df; sp += 1
+        dn = _box_d2(blo, bhi, near, q)
+        if dn <= bd2 and sp < 127:
+            stack[sp] = near; sd[sp] = dn; sp += 1
     return best
-
-
-def grid_layout(tri: np.ndarray, cell_mm: float) -> tuple[np.ndarray, float, np.ndarray]:
-    """(origin (3,) mm, cell size mm, dims (3,) int64) of the q_near grid over the mesh box."""
-    lo = tri.reshape(-1, 3).min(axis=0) - cell_mm
-    hi = tri.reshape(-1, 3).max(axis=0) + cell_mm
-    dims = np.maximum(np.ceil((hi - lo) / cell_mm).astype(np.int64), 1)
-    return lo.astype(np.float64), float(cell_mm), dims
 
 
 # results of `extend` other than a primitive code
@@ -249,20 +283,23 @@ def extend(S, use_ref, q_near, n_near, f_near, v_prev, q_sample, delta, cos_tau,
 @njit(cache=True)
 def grow(S, use_ref, goal_mask, avoid_mask, delta, cos_tau, theta, kappa_mode, launch_mode,
          use_catheter, max_iter, seed, pts, nrm, face, parent, prim, vdir, tip, n_start,
-         head, nxt, org, h, dims):
+         kd_lo, kd_hi):
     """Grow the tree in place from its first `n_start` nodes for up to `max_iter` iterations.
 
     pts/nrm/vdir/tip (N,3), face/parent (N,) int64, prim (N,) int8 are preallocated with
     N >= n_start + max_iter; vdir is each node's arrival direction (unit), tip the virtual
-    catheter tip of launch nodes. Returns an int64 statistics vector (ST_* indices).
+    catheter tip of launch nodes. kd_lo/kd_hi (3,): box of the q_near k-d tree (the mesh's).
+    Returns an int64 statistics vector (ST_* indices).
     """
+    blo, bhi, child, axis, split, head, count, nxt, meta = kd_init(
+        kd_lo, kd_hi, kd_capacity(pts.shape[0]) if not use_ref else 1, pts.shape[0])
     st = np.zeros(N_STATS, dtype=np.int64)
     st[ST_GOAL] = -1
     np.random.seed(seed)
     n = n_start
     if not use_ref:
         for i in range(n):
-            grid_insert(head, nxt, org, h, dims, pts, i)
+            kd_insert(blo, bhi, child, axis, split, head, count, nxt, meta, pts, i)
     it = 0
     while it < max_iter:
         it += 1
@@ -273,7 +310,7 @@ def grow(S, use_ref, goal_mask, avoid_mask, delta, cos_tau, theta, kappa_mode, l
         if use_ref:
             i_near = nearest_linear(pts, n, q_sample)
         else:
-            i_near = nearest_grid(head, nxt, org, h, dims, pts, n, q_sample)
+            i_near = kd_nearest(blo, bhi, child, axis, split, head, nxt, pts, q_sample)
         q_near = pts[i_near]
         n_near = nrm[i_near]
         f_near = face[i_near]
@@ -300,7 +337,7 @@ def grow(S, use_ref, goal_mask, avoid_mask, delta, cos_tau, theta, kappa_mode, l
         vdir[n] = arrive
         tip[n] = q_tip
         if not use_ref:
-            grid_insert(head, nxt, org, h, dims, pts, n)
+            kd_insert(blo, bhi, child, axis, split, head, count, nxt, meta, pts, n)
         n += 1
         if p_code == GLIDE:
             st[ST_GLIDE] += 1
@@ -375,5 +412,6 @@ def _flush_stale_cache() -> None:
 
 _flush_stale_cache()
 
-__all__ = ["grow", "extract_path", "nearest_grid", "nearest_linear", "grid_layout",
+__all__ = ["grow", "extend", "extract_path", "kd_init", "kd_insert", "kd_nearest",
+           "nearest_linear",
            "START", "GLIDE", "REBOUND", "LAUNCH", "dot3"]

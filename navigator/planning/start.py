@@ -24,11 +24,13 @@ def _geometry(backend: str):
 
 
 def start_node(S, start_point, direction, backend: str = "fast",
-               snap_mm: float = 3.0) -> tuple[np.ndarray, int, np.ndarray]:
-    """(q_init (3,) mm, face, n_init (3,)): first wall hit of start_point + t direction.
+               snap_mm: float = 1.0) -> tuple[np.ndarray, int, np.ndarray]:
+    """(q_init (3,) mm, face, n_init (3,)): where the wire first touches the wall.
 
-    A start point outside the lumen but within `snap_mm` of the wall (an observed tip on
-    the wall) snaps to the closest wall point. Raises InputError when neither works.
+    A start point within `snap_mm` of the wall (an observed tip already in contact, inside
+    or just outside the lumen) snaps to the closest wall point. Otherwise, from a point in
+    the lumen, the first wall hit of start_point + t direction. Raises InputError when the
+    point is outside the lumen or the axis leaves through an open end.
     """
     geo = _geometry(backend)
     p = np.asarray(start_point, dtype=np.float64).reshape(3)
@@ -38,6 +40,9 @@ def start_node(S, start_point, direction, backend: str = "fast",
         raise InputError(f"start point {p.tolist()} / direction {d.tolist()}: need finite "
                          "numbers and a non-zero direction")
     d = d / nd
+    q, f, dist = geo.closest_point(S, p)
+    if f >= 0 and dist <= snap_mm:
+        return np.asarray(q, dtype=np.float64).copy(), int(f), S.normals[f].copy()
     if geo.contains(S, p):
         t, f, q = geo.ray_first_hit(S, p, d, math.inf, -1)
         if f >= 0:
@@ -45,9 +50,6 @@ def start_node(S, start_point, direction, backend: str = "fast",
         raise InputError(f"the wire axis from {np.round(p, 2).tolist()} along "
                          f"{np.round(d, 3).tolist()} leaves the anatomy through an open end "
                          "without touching the wall; give a direction into the vessel")
-    q, f, dist = geo.closest_point(S, p)
-    if f >= 0 and dist <= snap_mm:
-        return np.asarray(q, dtype=np.float64).copy(), int(f), S.normals[f].copy()
     raise InputError(f"start point {np.round(p, 2).tolist()} is outside the lumen "
                      f"({dist:.1f} mm from the wall); give a point inside the vessel")
 

@@ -26,7 +26,8 @@ from numba import njit
 
 from navigator.geometry.fast import closest_point
 
-DEBUG = True
+DEBUG = False
+ACCEL = False
 N_FIX = 2  # clamp nodes on the entry line
 KP = 4  # contact planes per node
 BW = 8  # half bandwidth in scalar dofs: bending couples nodes i-2..i+2
@@ -108,34 +109,52 @@ def natural_shape(X, u0, h, wg, kap_g, phi_g, wc, kap_c, phi_c):
     tip bends toward cos(phi_t) U + sin(phi_t) (T x U), weighted by its stiffness w_t.
     """
     n = X.shape[0]
-    T = np.zeros((n, 3))  # T[j]: unit tangent of segment j (node j+1 -> node j, distal)
+    T = np.empty((n, 3))  # T[j]: unit tangent of segment j (node j+1 -> node j, distal)
     for j in range(n - 1):
-        T[j] = _unit(X[j] - X[j + 1])
-    U = np.zeros((n, 3))
-    u = u0 - np.dot(u0, T[n - 2]) * T[n - 2]
-    U[n - 2] = _unit(u)
+        a0, a1, a2 = X[j, 0] - X[j + 1, 0], X[j, 1] - X[j + 1, 1], X[j, 2] - X[j + 1, 2]
+        ln = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        ln = ln if ln > 1e-300 else 1.0
+        T[j, 0], T[j, 1], T[j, 2] = a0 / ln, a1 / ln, a2 / ln
+    T[n - 1] = T[n - 2]
+    U = np.empty((n, 3))
+    b0, b1, b2 = T[n - 2, 0], T[n - 2, 1], T[n - 2, 2]
+    d = u0[0] * b0 + u0[1] * b1 + u0[2] * b2
+    u_0, u_1, u_2 = u0[0] - d * b0, u0[1] - d * b1, u0[2] - d * b2
+    ln = math.sqrt(u_0 * u_0 + u_1 * u_1 + u_2 * u_2)
+    U[n - 2, 0], U[n - 2, 1], U[n - 2, 2] = u_0 / ln, u_1 / ln, u_2 / ln
     for j in range(n - 3, -1, -1):  # parallel transport a -> b: u - (b.u)/(1 + a.b) (a + b)
-        a, b = T[j + 1], T[j]
-        u = U[j + 1]
-        den = 1.0 + np.dot(a, b)
+        a0, a1, a2 = T[j + 1, 0], T[j + 1, 1], T[j + 1, 2]
+        b0, b1, b2 = T[j, 0], T[j, 1], T[j, 2]
+        u_0, u_1, u_2 = U[j + 1, 0], U[j + 1, 1], U[j + 1, 2]
+        den = 1.0 + a0 * b0 + a1 * b1 + a2 * b2
         if den > 1e-9:
-            u = u - np.dot(b, u) / den * (a + b)
-        u = u - np.dot(u, b) * b
-        U[j] = _unit(u)
+            c = (b0 * u_0 + b1 * u_1 + b2 * u_2) / den
+            u_0, u_1, u_2 = u_0 - c * (a0 + b0), u_1 - c * (a1 + b1), u_2 - c * (a2 + b2)
+        c = u_0 * b0 + u_1 * b1 + u_2 * b2
+        u_0, u_1, u_2 = u_0 - c * b0, u_1 - c * b1, u_2 - c * b2
+        ln = math.sqrt(u_0 * u_0 + u_1 * u_1 + u_2 * u_2)
+        ln = ln if ln > 1e-300 else 1.0
+        U[j, 0], U[j, 1], U[j, 2] = u_0 / ln, u_1 / ln, u_2 / ln
     U[n - 1] = U[n - 2]
     c0 = np.zeros((n, 3))
+    cg, sg, cc, sc = math.cos(phi_g), math.sin(phi_g), math.cos(phi_c), math.sin(phi_c)
     for i in range(1, n - 1):
-        t = _unit(T[i - 1] + T[i])
-        u = _unit(U[i] - np.dot(U[i], t) * t)
-        v = np.cross(t, u)
         w = wg[i] + wc[i]
-        if w <= 0.0:
+        mg = 2.0 * (1.0 - math.cos(h * kap_g[i])) / kap_g[i] * wg[i] / w if kap_g[i] > 0 and wg[i] > 0 else 0.0
+        mc = 2.0 * (1.0 - math.cos(h * kap_c[i])) / kap_c[i] * wc[i] / w if kap_c[i] > 0 and wc[i] > 0 else 0.0
+        if mg == 0.0 and mc == 0.0:
             continue
-        for kap, phi, wt in ((kap_g[i], phi_g, wg[i]), (kap_c[i], phi_c, wc[i])):
-            if kap > 0.0 and wt > 0.0:
-                mag = 2.0 * (1.0 - math.cos(h * kap)) / kap  # |second difference| on a circle
-                d = math.cos(phi) * u + math.sin(phi) * v
-                c0[i] += (wt / w) * mag * d
+        t0, t1, t2 = T[i - 1, 0] + T[i, 0], T[i - 1, 1] + T[i, 1], T[i - 1, 2] + T[i, 2]
+        ln = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+        t0, t1, t2 = t0 / ln, t1 / ln, t2 / ln
+        u_0, u_1, u_2 = U[i, 0], U[i, 1], U[i, 2]
+        c = u_0 * t0 + u_1 * t1 + u_2 * t2
+        u_0, u_1, u_2 = u_0 - c * t0, u_1 - c * t1, u_2 - c * t2
+        ln = math.sqrt(u_0 * u_0 + u_1 * u_1 + u_2 * u_2)
+        u_0, u_1, u_2 = u_0 / ln, u_1 / ln, u_2 / ln
+        v0, v1, v2 = t1 * u_2 - t2 * u_1, t2 * u_0 - t0 * u_2, t0 * u_1 - t1 * u_0  # t x u
+        fu, fv = mg * cg + mc * cc, mg * sg + mc * sc
+        c0[i, 0], c0[i, 1], c0[i, 2] = fu * u_0 + fv * v0, fu * u_1 + fv * v1, fu * u_2 + fv * v2
     return c0, U
 
 
@@ -184,26 +203,37 @@ def _energy(X, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
     c0, _ = natural_shape(X, u0, h, wg, kap_g, phi_g, wc, kap_c, phi_c)
     e = 0.0
     for i in range(1, n - 1):
-        r = X[i - 1] - 2.0 * X[i] + X[i + 1] - c0[i]
-        e += 0.5 * kb[i] * np.dot(r, r)
+        r2 = 0.0
+        for a in range(3):
+            r = X[i - 1, a] - 2.0 * X[i, a] + X[i + 1, a] - c0[i, a]
+            r2 += r * r
+        e += 0.5 * kb[i] * r2
     for j in range(min(nf, n - 1)):
-        d = X[j] - X[j + 1]
-        l = math.sqrt(np.dot(d, d))
-        e += 0.5 * ks[j] * (l - h) ** 2
+        l2 = 0.0
+        for a in range(3):
+            l2 += (X[j, a] - X[j + 1, a]) ** 2
+        e += 0.5 * ks[j] * (math.sqrt(l2) - h) ** 2
     for i in range(nf):
-        e -= np.dot(wgt[i], X[i])
+        for a in range(3):
+            e -= wgt[i, a] * X[i, a]
         if not active[i]:
             continue
         for k in range(npl[i]):
-            z = pg[i, k] + np.dot(pn[i, k], X[i] - x0[i]) + delta
+            z = pg[i, k] + delta
+            for a in range(3):
+                z += pn[i, k, a] * (X[i, a] - x0[i, a])
             if z > delta:
                 e += kc * (0.5 * z * z - 0.5 * delta * z + delta * delta / 6.0)
             elif z > 0.0:
                 e += kc * z * z * z / (6.0 * delta)
         if mu > 0.0 and anchored[i]:
-            dv = X[i] - A[i]
-            dt = dv - np.dot(dv, pn[i, 0]) * pn[i, 0]
-            e += 0.5 * kc * np.dot(dt, dt)
+            dn = 0.0
+            for a in range(3):
+                dn += (X[i, a] - A[i, a]) * pn[i, 0, a]
+            t2 = 0.0
+            for a in range(3):
+                t2 += (X[i, a] - A[i, a] - dn * pn[i, 0, a]) ** 2
+            e += 0.5 * kc * t2
     return e
 
 
@@ -227,6 +257,7 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
     clear = np.full(n, -1.0)  # clearance bound from the last query (mm), < 0: query now
     moved = np.zeros(n)
     M = np.zeros((3, 3))
+    prev = np.zeros((n, 3))
     it = 0
     last = 0.0
     for it in range(1, max_iter + 1):
@@ -358,8 +389,31 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
             if et <= e0 + 1e-4 * scale * slope or slope >= 0.0:
                 break
             scale *= 0.5
+        # acceleration along the previous move: slow sliding modes of the rod along the
+        # wall creep by similar steps; try jumping several of them at once
+        pmax = 0.0
+        for i in range(nf):
+            pmax = max(pmax, math.sqrt(np.dot(prev[i], prev[i])))
+        if ACCEL and it > 1 and scale == 1.0:
+            Xm = Xt.copy()
+            for beta in (8.0, 4.0, 2.0):
+                if beta * pmax > max_step:
+                    continue
+                for i in range(nf):
+                    for a in range(3):
+                        Xm[i, a] = Xt[i, a] + beta * prev[i, a]
+                _inextensible(Xm, nf, h)
+                em = _energy(Xm, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
+                             active, npl, pg, pn, x0, A, anchored, mu, kc, delta)
+                if em < et:
+                    Xt[:, :] = Xm
+                    et = em
+                    break
         if DEBUG:
             print(it, e0, et, slope, scale, big)
+        for i in range(nf):
+            for a in range(3):
+                prev[i, a] = Xt[i, a] - X[i, a]
         for i in range(nf):
             d2 = 0.0
             for a in range(3):
@@ -385,7 +439,9 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
             lim = mu * fn / kc
             if lt > lim:
                 A[i] = X[i] - dt * (lim / lt)
-        last = big * scale
+        last = 0.0
+        for i in range(nf):
+            last = max(last, math.sqrt(np.dot(prev[i], prev[i])))
         if last < tol:
             break
     nc = 0

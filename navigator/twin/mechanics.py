@@ -121,9 +121,8 @@ class WireMechanics:
             self._rot["c"].update(cmd[3], fs_c, min(1.0, wrap_c / math.pi)),
         ])
         start = self._tip.copy()
-        h = self.params.solver.segment_mm
         n_sub = max(1, int(math.ceil(max(abs(target[0] - start[0]), abs(target[2] - start[2]))
-                                     / (2.0 * h))),
+                                     / self.params.solver.substep_mm)),
                     int(math.ceil(max(abs(target[1] - start[1]), abs(target[3] - start[3]))
                                   / MAX_SUBSTEP_ROT_DEG)))
         for k in range(1, n_sub + 1):
@@ -159,7 +158,8 @@ class WireMechanics:
         if n_old == 0 or abs(delta) < 1e-12:
             return X
         p = self.params
-        reach = max(p.guidewire.tip_soft_length_mm, p.catheter.tip_soft_length_mm)
+        reach = max(t.tip_straight_mm + t.tip_bend_radius_mm * math.radians(t.tip_bend_angle_deg)
+                    for t in (p.guidewire, p.catheter)) + p.solver.segment_mm
         k = np.arange(len(s))
         keep = (k < n_old - _rod.N_FIX) & (s - delta > 0) & (k * p.solver.segment_mm < reach)
         if keep.any():  # translate the distal shape as the shaft behind it slides

@@ -41,6 +41,7 @@ class ToolParams:
 @dataclass(frozen=True)
 class SolverParams:
     segment_mm: float
+    substep_mm: float
     max_iterations: int
     tolerance_mm: float
     max_step_mm: float
@@ -89,6 +90,7 @@ _RANGES = {
     "tip_bend_angle_deg": (0.0, 180.0, True),
     "weight_n_per_mm": (0.0, 1.0, True),
     "segment_mm": (0.2, 10.0, True),
+    "substep_mm": (0.05, 20.0, True),
     "max_iterations": (1, 10000, True),
     "tolerance_mm": (0.0, 1.0, False),
     "max_step_mm": (0.0, 10.0, False),

@@ -1,0 +1,361 @@
+"""One navigation run, wired from the pipeline's stages (what `run`, `demo` and `bench loop`
+call): anatomy -> C-arm -> plan -> robot + frame source (or the digital twin) -> registration
+-> perception -> closed loop -> recording, rerun log, outcome.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from navigator.errors import InputError
+from navigator.loop import LoopLimits, NavigationLoop, Outcome, node_points
+from navigator.twin.rig import TwinSettings, truth_json
+
+OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm=math.inf,
+                       tip_lost_s=math.inf, no_frame_s=math.inf)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one run needs (mm, degrees, s)."""
+
+    anatomy: str = "classic"
+    faces: int | None = None
+    target: str = "RCCA"
+    source: str = "sim"
+    robot: str = "sim"
+    record: Path | None = None
+    rrd: Path | None = None
+    connect: str | None = None
+    landmarks: Path | None = None          # landmark pixels (JSON) for a live registration
+    twin: TwinSettings = TwinSettings()
+    registration_error_mm: float = 1.5     # simulated landmark error (twin only)
+    seed: int = 0
+    closed_loop: bool = True
+    rotation: str = "steered"              # "steered" (navigator.steering) | "paper" (eq. wire_rotation)
+    limits: LoopLimits = LoopLimits()
+    replan_iterations: int = 20_000
+    image_every: int = 2                   # rerun: log every k-th frame image
+
+
+@dataclass
+class RunResult:
+    outcome: Outcome
+    plan: dict
+    config: dict
+    true_success: bool | None = None       # twin ground truth: true tip in the goal region
+    true_tip_error_mm: list = field(default_factory=list)
+    final_true_tip_mm: list | None = None
+    registration: dict | None = None
+    stage_ms: dict = field(default_factory=dict)
+    frames: int = 0
+    record: str | None = None
+    rrd: str | None = None
+
+    def summary(self) -> dict:
+        o = self.outcome
+        lat = np.asarray(o.latencies_ms) if o.latencies_ms else np.zeros(0)
+        return {
+            "stop": o.stop, "reason": o.reason, "success": o.success,
+            "true_success": self.true_success, "steps": o.steps_executed,
+            "corrections": o.corrections, "replans": o.replans,
+            "duration_s": round(o.duration_s, 3), "frames": self.frames,
+            "latency_ms_median": round(float(np.median(lat)), 2) if lat.size else None,
+            "latency_ms_max": round(float(lat.max()), 2) if lat.size else None,
+            "replan_ms_max": round(max(o.replan_ms), 2) if o.replan_ms else None,
+            "stage_ms": {k: round(v, 2) for k, v in self.stage_ms.items()},
+            "true_tip_error_mm_max": (round(float(max(self.true_tip_error_mm)), 3)
+                                      if self.true_tip_error_mm else None),
+            "record": self.record, "rrd": self.rrd,
+        }
+
+
+def view_points(anatomy) -> np.ndarray:
+    """(N, 3) mm: the part of the anatomy an A/P arch view frames (aortic root and above)."""
+    v = anatomy.vertices
+    marks = anatomy.landmarks
+    z0 = float(marks["ascending_aorta"][0][2]) - 10.0 if "ascending_aorta" in marks else v[:, 2].min()
+    sel = v[v[:, 2] >= z0]
+    return sel if len(sel) else v
+
+
+def visible_landmarks(anatomy, carm, margin_px: float = 20.0) -> list[str]:
+    """Landmark labels (not 'start') whose first point projects inside the detector."""
+    w, h = carm.detector_px
+    out = []
+    for label, pts in anatomy.landmarks.items():
+        if label == "start":
+            continue
+        u, v = carm.project(pts[:1])[0]
+        if margin_px <= u < w - margin_px and margin_px <= v < h - margin_px:
+            out.append(label)
+    return out
+
+
+def simulated_registration(anatomy, carm, error_mm: float, seed: int):
+    """Register from the landmarks the twin's C-arm sees, each displaced by `error_mm` in a
+    random direction (annotation and picking error): returns (Registration, pixels)."""
+    from navigator.registration import register_from_pixels
+
+    rng = np.random.default_rng(seed)
+    labels = visible_landmarks(anatomy, carm)
+    if len(labels) < 2:
+        raise InputError("fewer than 2 landmarks are visible to the C-arm; cannot register")
+    pixels = {}
+    for lab in labels:
+        d = rng.normal(size=3)
+        p = anatomy.landmarks[lab][0] + error_mm * d / np.linalg.norm(d)
+        pixels[lab] = carm.project(p[None])[0]
+    return register_from_pixels(carm, anatomy, pixels), pixels
+
+
+def goal_checker(anatomy, target: str, registration, carm):
+    """at_goal(tip_mm, tip_px): the tip's projection lies within the goal band of the
+    target's distal landmark (the local vessel radius, mm at the isocentre)."""
+    from navigator.anatomy.regions import local_radius
+
+    from navigator.anatomy.model import canonical_label
+    key = canonical_label(target) or target
+    p = anatomy.landmarks[key][-1]
+    r = float(local_radius(anatomy, p))
+    goal_px = registration.project(carm, p[None])[0]
+    mmpp = float(carm.mm_per_px_at_isocentre)
+
+    def at_goal(tip_mm, tip_px) -> bool:
+        return tip_px is not None and float(np.linalg.norm(np.asarray(tip_px) - goal_px)) * mmpp <= r
+
+    return at_goal
+
+
+def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
+    """Ground truth: the tip's nearest wall face is a goal face of the target."""
+    from navigator.geometry import closest_points
+    from navigator.planning.planner import context
+
+    ctx = context(anatomy)
+    goal, _avoid = ctx.masks_for(anatomy, target.upper(), None)
+    _q, face, _d = closest_points(ctx.S, np.asarray(tip_mm, float)[None])
+    return bool(goal[int(np.asarray(face)[0])])
+
+
+def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
+              max_iterations: int = 60_000):
+    from navigator.planning.planner import PlannerParams, plan
+
+    return plan(anatomy, target, start_point, start_direction,
+                PlannerParams(seed=seed, max_iterations=max_iterations))
+
+
+def execution_plan(plan, rotation: str, zero_bend_direction) -> dict:
+    """The plan dict the loop executes: its steps' rotations steered or the paper's."""
+    from navigator.steering import steered_plan
+
+    if rotation == "steered":
+        return steered_plan(plan, zero_bend_direction)
+    if rotation == "paper":
+        return plan.to_dict()
+    raise InputError(f"rotation {rotation!r}: use 'steered' or 'paper'")
+
+
+class _Sinks:
+    """Fans loop events and frames out to the recording and the rerun log."""
+
+    def __init__(self, writer, logger, carm, registration, loop_ref: list):
+        self.writer, self.logger = writer, logger
+        self.carm, self.registration = carm, registration
+        self.loop_ref = loop_ref
+        self.t0 = time.monotonic()
+        self.true_errors: list[float] = []
+        self.last_truth: dict | None = None
+        self.frames = 0
+        self.stage_ms: dict[str, list] = {}
+
+    def event(self, ev: dict) -> None:
+        if self.writer is not None:
+            self.writer.append_event(ev)
+        if self.logger is not None and ev.get("type") in ("state", "decision", "replan"):
+            t = ev["t"] - self.t0
+            if ev["type"] == "decision":
+                d = ev["decision"]
+                text = f"step {d['step']}: {d['kind']}: {d['reason']}"
+                level = "WARN" if d["kind"] in ("hold", "replan", "correct") else "INFO"
+            else:
+                text, level = f"{ev['type']}: {ev.get('state', '')} {ev.get('reason', '')}", "INFO"
+            self.logger.log_state(t, text, level)
+            if ev["type"] == "decision" and math.isfinite(ev["decision"]["deviation_mm"]):
+                self.logger.log_scalars(t, {"error/tracking_mm": ev["decision"]["deviation_mm"]})
+        if self.logger is not None and ev.get("type") == "command":
+            self.logger.log_axes(ev["t"] - self.t0, command=ev["axes"])
+
+    def frame(self, frame, det, track, tip_mm, timings) -> None:
+        loop = self.loop_ref[0] if self.loop_ref else None
+        t = frame.timestamp - self.t0
+        truth = frame.meta.get("truth")
+        node = None if loop is None else loop.state.step + 1
+        for k, v in timings.items():
+            self.stage_ms.setdefault(k, []).append(v)
+        if truth is not None and loop is not None:
+            k = min(node, len(loop.points) - 1)
+            self.true_errors.append(float(np.linalg.norm(truth["guidewire_tip"] - loop.points[k])))
+            self.last_truth = truth
+        self.frames += 1
+        if self.writer is not None:
+            from navigator.recording import frame_event
+
+            rel = self.writer.write_frame(frame.meta.get("index", self.frames), frame.timestamp,
+                                          frame.image)
+            tracker = {"state": track.status, "tip_px": track.position.tolist(),
+                       "tip_mm": None if tip_mm is None else list(map(float, tip_mm)),
+                       "cov_px2": track.covariance.tolist()}
+            self.writer.append_event(frame_event(
+                frame.meta.get("index", self.frames), frame.timestamp, frame=rel, detection=det,
+                tracker=tracker, plan_id=0 if loop is None else loop.state.replans,
+                node_index=node, latency_ms=timings,
+                truth=None if truth is None else truth_json(truth)))
+        if self.logger is not None:
+            plan_px = None if loop is None else loop.points_px
+            self.logger.log_frame(t, frame.image, detection=det, plan_px=plan_px,
+                                  frame=self.frames,
+                                  truth_px=None if truth is None else truth.get("centerline_px"))
+            self.logger.log_latency(t, timings, frame=self.frames)
+            if tip_mm is not None:
+                self.logger.log_tip(t, tip_mm, None, frame=self.frames)
+            if truth is not None:
+                self.logger.log_true_wire(t, truth["guidewire"], truth["catheter"], frame=self.frames)
+
+
+def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
+    """One run from anatomy to outcome; the robot is held on every stop but the goal."""
+    from navigator.anatomy import load
+    from navigator.imaging.carm import load_carm
+    from navigator.perception import Perception
+    from navigator.recording import RecordingWriter, anatomy_reference
+    from navigator.viz import RunLogger
+
+    say = progress or (lambda msg: None)
+    anatomy = load(cfg.anatomy, faces=cfg.faces)
+    carm = load_carm().centred_on(view_points(anatomy))
+    say(f"planning {cfg.anatomy} -> {cfg.target.upper()}")
+    plan0 = make_plan(anatomy, cfg.target, cfg.seed)
+    if not plan0.success:
+        raise InputError(f"no plan to {cfg.target}: {plan0.reason}")
+    twin = None
+    sim = cfg.source == "sim"
+    if sim:
+        from navigator.twin.rig import DigitalTwin
+
+        if cfg.robot != "sim":
+            raise InputError("--source sim is the digital twin: it needs --robot sim")
+        start = np.asarray(plan0.start_point)
+        pre = float(np.linalg.norm(np.asarray(plan0.nodes[0].point) - start))
+        twin = DigitalTwin(anatomy, carm, start, np.asarray(plan0.start_direction), pre,
+                           replace(cfg.twin, seed=cfg.seed))
+        robot, source = twin.robot, twin.source()
+        zero_bend = twin.params.zero_bend_direction
+    else:
+        from navigator.imaging.sources import open_source
+        from navigator.robot.base import open_robot
+        from navigator.twin.params import load_twin_params
+
+        robot, source = open_robot(cfg.robot), open_source(cfg.source)
+        zero_bend = load_twin_params("perfect").zero_bend_direction
+    exec_plan = execution_plan(plan0, cfg.rotation, zero_bend)
+    writer = logger = None
+    loop_ref: list = []
+    try:
+        robot.connect()
+        if sim:
+            registration, pixels = simulated_registration(anatomy, carm, cfg.registration_error_mm,
+                                                          cfg.seed)
+        else:
+            from navigator.registration import read_landmark_pixels, register_from_pixels
+
+            if cfg.landmarks is None:
+                raise InputError("a live run needs --landmarks FILE with the landmark pixels "
+                                 "of the first frame (JSON {label: [u, v]})")
+            pixels = read_landmark_pixels(cfg.landmarks)
+            registration = register_from_pixels(carm, anatomy, pixels)
+        config = _config_dict(cfg)
+        session = {"anatomy": anatomy_reference(anatomy, cfg.anatomy, cfg.faces),
+                   "target": cfg.target.upper(), "calibration": {"carm": carm.to_dict()},
+                   "registration": registration.to_dict(),
+                   "landmark_pixels": {k: list(map(float, v)) for k, v in pixels.items()},
+                   "configuration": config, "plan": exec_plan}
+        if cfg.record is not None:
+            writer = RecordingWriter(cfg.record, session)
+        rrd = cfg.rrd if cfg.rrd is not None else (
+            writer.rrd_path if writer is not None else None)
+        if rrd is not None or cfg.connect:
+            logger = RunLogger(path=None if cfg.connect else rrd, connect_addr=cfg.connect,
+                               image_every=cfg.image_every)
+            logger.log_anatomy(anatomy)
+            tree = plan0.tree
+            logger.log_plan(node_points(exec_plan), [n["primitive"] for n in exec_plan["nodes"]],
+                            tree_points=getattr(tree, "points", None),
+                            tree_parents=getattr(tree, "parents", None))
+        sinks = _Sinks(writer, logger, carm, registration, loop_ref)
+        perception = Perception(source, carm, registration, anatomy, on_frame=sinks.frame)
+
+        def replan(start_mm, direction):
+            p = make_plan(anatomy, cfg.target, cfg.seed + 1, start_mm, direction,
+                          cfg.replan_iterations)
+            if not p.success:
+                return None
+            new = execution_plan(p, cfg.rotation, zero_bend)
+            if writer is not None:
+                writer.append_event({"kind": "plan", "plan_id": loop_ref[0].state.replans + 1,
+                                     "plan": new})
+            return new
+
+        limits = cfg.limits if cfg.closed_loop else OPEN_LOOP
+        loop = NavigationLoop(robot, perception, exec_plan,
+                              project=lambda P: registration.project(carm, P),
+                              mm_per_px=float(carm.mm_per_px_at_isocentre),
+                              at_goal=goal_checker(anatomy, cfg.target, registration, carm),
+                              replan=replan if cfg.closed_loop else None, limits=limits,
+                              sink=sinks.event)
+        loop_ref.append(loop)
+        say(f"executing {len(exec_plan['steps'])} steps "
+            f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")
+        outcome = loop.run()
+        result = RunResult(outcome, exec_plan, config, registration=registration.to_dict(),
+                           frames=sinks.frames,
+                           stage_ms={k: float(np.median(v)) for k, v in sinks.stage_ms.items()},
+                           true_tip_error_mm=sinks.true_errors,
+                           record=None if writer is None else str(writer.dir),
+                           rrd=None if rrd is None else str(rrd))
+        if twin is not None:
+            tip = twin.shapes().guidewire_tip
+            result.final_true_tip_mm = list(map(float, tip))
+            result.true_success = true_in_goal(anatomy, cfg.target, tip)
+        if writer is not None:
+            writer.append_event({"kind": "end", **result.summary()})
+            writer.update_session({"outcome": result.summary()})
+        return result
+    finally:
+        if logger is not None:
+            logger.close()
+        if writer is not None:
+            writer.close()
+        try:
+            if twin is not None:
+                twin.close()
+            else:
+                robot.close()
+        finally:
+            source.close()
+
+
+def _config_dict(cfg: RunConfig) -> dict:
+    d = asdict(cfg)
+    for k, v in d.items():
+        if isinstance(v, Path):
+            d[k] = str(v)
+    d["limits"] = {k: (None if isinstance(v, float) and math.isinf(v) else v)
+                   for k, v in d["limits"].items()}
+    return d

@@ -1,0 +1,127 @@
+"""`navigator bench loop`: closed loop vs the paper's open loop on the digital twin."""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+MODES = {
+    # name: (closed_loop, rotation)
+    "closed": (True, "steered"),
+    "open-steered": (False, "steered"),
+    "open-paper": (False, "paper"),
+}
+
+
+def registration_error_mm(seed: int) -> float:
+    """1-2 mm, drawn per seed."""
+    return float(np.random.default_rng(10_000 + seed).uniform(1.0, 2.0))
+
+
+def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
+            max_steps: int | None = None) -> dict:
+    """One twin run with a recording under `out`; its summary plus the paper's tracking error."""
+    from dataclasses import replace
+
+    from navigator.analysis.cli import run_analysis
+    from navigator.app import RunConfig, run_navigation
+    from navigator.errors import NavigatorError
+    from navigator.loop import LoopLimits
+
+    closed, rotation = MODES[mode]
+    rec = Path(out) / f"{anatomy}-{target}-s{seed}-{mode}"
+    limits = LoopLimits() if max_steps is None else replace(LoopLimits(), max_steps=max_steps)
+    cfg = RunConfig(anatomy=anatomy, target=target, seed=seed, record=rec, closed_loop=closed,
+                    rotation=rotation, registration_error_mm=registration_error_mm(seed),
+                    limits=limits, image_every=10)
+    row = {"anatomy": anatomy, "target": target.upper(), "seed": seed, "mode": mode}
+    try:
+        res = run_navigation(cfg)
+    except NavigatorError as err:
+        row.update(error=str(err), true_success=False)
+        return row
+    s = res.summary()
+    an = run_analysis([rec], out=rec / "analysis").summary["pooled"]
+    row.update({k: s[k] for k in ("stop", "true_success", "duration_s", "corrections", "replans",
+                                  "latency_ms_median", "latency_ms_max", "replan_ms_max",
+                                  "true_tip_error_mm_max", "steps", "frames")})
+    row["stage_ms"] = s["stage_ms"]
+    row["tracking_error_mm_max"] = an["tracking_error_mm"].get("max")
+    row["tracking_error_mm_mean"] = an["tracking_error_mm"].get("mean")
+    return row
+
+
+def _agg(rows: list[dict]) -> dict:
+    ok = [r for r in rows if r.get("true_success")]
+
+    def stat(key, fn):
+        v = [r[key] for r in rows if r.get(key) is not None and math.isfinite(r[key])]
+        return round(float(fn(v)), 3) if v else None
+
+    return {"runs": len(rows), "success_rate": round(len(ok) / max(len(rows), 1), 3),
+            "time_to_target_s_mean": (round(float(np.mean([r["duration_s"] for r in ok])), 2)
+                                      if ok else None),
+            "tracking_error_mm_max": stat("tracking_error_mm_max", max),
+            "tracking_error_mm_mean": stat("tracking_error_mm_mean", np.mean),
+            "true_tip_error_mm_max": stat("true_tip_error_mm_max", max),
+            "corrections_mean": stat("corrections", np.mean),
+            "replans_mean": stat("replans", np.mean),
+            "latency_ms_median": stat("latency_ms_median", np.median),
+            "latency_ms_max": stat("latency_ms_max", max),
+            "replan_ms_max": stat("replan_ms_max", max)}
+
+
+def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
+              out: Path | None, modes=("closed", "open-paper"),
+              max_steps: int | None = None) -> dict:
+    """Every (anatomy, target, seed, mode); rows and per-mode aggregates."""
+    tmp = None
+    if out is None:
+        tmp = tempfile.TemporaryDirectory(prefix="navigator-bench-loop-")
+        out = Path(tmp.name)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = [(a, t, s, m) for a in anatomies for t in targets for s in range(seeds) for m in modes]
+    try:
+        if jobs > 1 and len(tasks) > 1:
+            with ProcessPoolExecutor(max_workers=jobs) as ex:
+                rows = list(ex.map(one_run, *zip(*tasks), [str(out)] * len(tasks),
+                                   [max_steps] * len(tasks)))
+        else:
+            rows = [one_run(a, t, s, m, str(out), max_steps) for a, t, s, m in tasks]
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    return {"rows": rows, "modes": {m: _agg([r for r in rows if r["mode"] == m]) for m in modes},
+            "aim": {"success_rate": 1.0, "tracking_error_mm_max": 0.64, "latency_ms_max": 50.0,
+                    "replan_ms_max": 50.0},
+            "recordings": None if tmp is not None else str(out)}
+
+
+def print_table(res: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    t = Table(title="bench loop: runs")
+    cols = ("anatomy", "target", "seed", "mode", "stop", "true_success", "duration_s",
+            "corrections", "replans", "tracking_error_mm_max", "true_tip_error_mm_max",
+            "latency_ms_max")
+    for col in cols:
+        t.add_column(col)
+    for r in res["rows"]:
+        t.add_row(*[str(r.get(col, r.get("error", "")) if col != "stop" else
+                        r.get("stop", r.get("error", ""))) for col in cols])
+    c.print(t)
+    t = Table(title="bench loop: closed loop vs open loop (aim: 100%, <0.64 mm, <50 ms)")
+    keys = list(next(iter(res["modes"].values())).keys())
+    t.add_column("metric")
+    for m in res["modes"]:
+        t.add_column(m)
+    for k in keys:
+        t.add_row(k, *[str(res["modes"][m][k]) for m in res["modes"]])
+    c.print(t)

@@ -1,0 +1,100 @@
+"""The loop's eyes: frame -> segment wire -> track the tip (2D Kalman) -> back-project (3D).
+
+`Perception.observe(after)` returns the loop's `Observation` from the first frame that
+arrived after a motion ended, and hands every frame and its results to `on_frame` (the
+recording and the rerun log).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from navigator.loop import Observation
+
+
+@dataclass(frozen=True)
+class PerceptionSettings:
+    """Tracker and back-projection tuning (px, s)."""
+
+    meas_std_px: float = 1.5
+    accel_std_px: float = 400.0
+    lost_after_s: float = 1.0
+    read_timeout_s: float = 1.0
+    max_stale_frames: int = 30
+
+
+class Perception:
+    """Wraps a frame source with segmentation, tip tracking and back-projection.
+
+    carm: the C-arm model; registration: anatomy -> C-arm world; anatomy: for the wall
+    crossings of the back-projected ray; on_frame(frame, detection, track, tip_mm, timings).
+    """
+
+    def __init__(self, source, carm, registration, anatomy, *,
+                 settings: PerceptionSettings = PerceptionSettings(),
+                 on_frame: Callable | None = None, clock: Callable[[], float] = time.monotonic):
+        from navigator.registration import WallRayCaster
+        from navigator.tracking import TipTracker
+
+        self.source, self.carm, self.registration = source, carm, registration
+        self.settings, self.on_frame, self.clock = settings, on_frame, clock
+        self.mm_per_px = float(carm.mm_per_px_at_isocentre)
+        self.caster = WallRayCaster(anatomy)
+        self.tracker = TipTracker(dim=2, meas_std=settings.meas_std_px,
+                                  accel_std=settings.accel_std_px,
+                                  lost_after_s=settings.lost_after_s)
+        self.last_tip_mm: np.ndarray | None = None
+        self.frames = 0
+
+    def _read(self, after: float):
+        """The next frame that arrived after `after`, or a SourceEvent."""
+        from navigator.imaging.sources import SourceEvent
+
+        for _ in range(self.settings.max_stale_frames):
+            item = self.source.read(timeout_s=self.settings.read_timeout_s)
+            if isinstance(item, SourceEvent) or item.timestamp >= after:
+                return item
+        return item
+
+    def observe(self, after: float) -> Observation:
+        from navigator.imaging.segment import segment_wire
+        from navigator.imaging.sources import SourceEvent
+        from navigator.registration import back_project
+
+        item = self._read(after)
+        if isinstance(item, SourceEvent):
+            return Observation(self.clock(), False, event=item.kind,
+                               meta={"message": item.message})
+        frame, arrival = item, item.timestamp
+        t0 = time.perf_counter()
+        pred_px = None
+        if self.tracker.status in ("tracking", "coasting"):
+            pred_px, _ = self.tracker.predict(frame.timestamp)
+        det = segment_wire(frame.image, self.mm_per_px, prior_tip_px=pred_px)
+        t1 = time.perf_counter()
+        track = self.tracker.update(frame.timestamp, det.tip_px if det.found else None)
+        t2 = time.perf_counter()
+        found = bool(det.found and track.accepted)
+        tip_px = np.asarray(det.tip_px, float) if found else None
+        tip_mm = None
+        if found:
+            tip_mm = back_project(tip_px, self.carm, self.registration,
+                                  prediction_mm=self.last_tip_mm, caster=self.caster)
+            if not np.all(np.isfinite(tip_mm)):
+                tip_mm = None
+            else:
+                self.last_tip_mm = tip_mm
+        t3 = time.perf_counter()
+        timings = {"segment_ms": (t1 - t0) * 1e3, "track_ms": (t2 - t1) * 1e3,
+                   "backproject_ms": (t3 - t2) * 1e3, "perception_ms": (t3 - t0) * 1e3}
+        index = int(frame.meta.get("index", self.frames))
+        self.frames += 1
+        if self.on_frame is not None:
+            self.on_frame(frame, det, track, tip_mm, timings)
+        return Observation(frame.timestamp, found, tip_px, tip_mm, index, arrival,
+                           meta={"timings": timings, "track": track.status,
+                                 "reason": det.reason})

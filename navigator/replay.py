@@ -1,0 +1,99 @@
+"""Replay: re-run perception, tracking and the loop's decisions on a recording (robot none)
+and report where the decisions differ from the recorded ones."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from navigator.errors import InputError
+from navigator.loop import LoopLimits, LoopState, Observation, decide, node_points
+
+
+def _limits(session: dict) -> LoopLimits:
+    raw = dict((session.get("configuration") or {}).get("limits") or {})
+    raw = {k: (math.inf if v is None else v) for k, v in raw.items()}
+    return LoopLimits(**raw) if raw else LoopLimits()
+
+
+def _plans(rec) -> dict[int, dict]:
+    plans = {0: rec.session["plan"]}
+    for ev in rec.events("plan"):
+        plans[int(ev["plan_id"])] = ev["plan"]
+    return plans
+
+
+def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None = None) -> dict:
+    """{"decisions", "agree", "differences": [...]} for a recording made by `run`/`demo`."""
+    from navigator.anatomy import load
+    from navigator.app import goal_checker
+    from navigator.imaging.carm import CArm
+    from navigator.perception import Perception
+    from navigator.recording import Recording, check_anatomy
+    from navigator.registration import Registration
+    from navigator.viz import RunLogger
+
+    rec = Recording.open(recording)
+    s = rec.session
+    for key in ("anatomy", "calibration", "registration", "plan"):
+        if key not in s:
+            raise InputError(f"{rec.dir}/session.json has no {key!r}; replay needs a recording "
+                             "written by `navigator run` or `navigator demo`")
+    ref = s["anatomy"]
+    anatomy = load(ref.get("spec") or ref.get("name"), faces=ref.get("faces"))
+    check_anatomy(s, anatomy)
+    carm = CArm(**s["calibration"]["carm"])
+    r = s["registration"]
+    registration = Registration(np.asarray(r["R"], float), np.asarray(r["t_mm"], float))
+    limits = _limits(s)
+    plans = _plans(rec)
+    frame_plan = {ev["index"]: int(ev.get("plan_id", 0)) for ev in rec.events("frame")}
+    recorded = [ev for ev in rec.events() if ev.get("type") == "decision"
+                or ev.get("kind") == "decision"]
+    by_frame: dict[int, list[dict]] = {}
+    for ev in recorded:
+        by_frame.setdefault(int(ev["frame_index"]), []).append(ev)
+    logger = RunLogger(rrd) if rrd is not None else None
+    mmpp = float(carm.mm_per_px_at_isocentre)
+    at_goal = goal_checker(anatomy, s.get("target", "RCCA"), registration, carm)
+    perception = Perception(rec.source(realtime), carm, registration, anatomy)
+    state = LoopState()
+    diffs, agree, first = [], 0, True
+    while True:
+        obs = perception.observe(after=-math.inf)
+        if obs.event == "end":
+            break
+        if first:
+            state.last_seen = state.last_frame = obs.timestamp
+            first = False
+        if obs.event == "":
+            state.last_frame = obs.timestamp
+        if obs.found:
+            state.last_seen = obs.timestamp
+        if logger is not None and obs.tip_mm is not None:
+            logger.log_tip(obs.timestamp, obs.tip_mm)
+        for ev in by_frame.get(obs.frame_index, []):
+            want = ev["decision"]
+            k = int(want["step"])
+            pts = node_points(plans.get(frame_plan.get(obs.frame_index, 0), plans[0]))
+            k = min(k, len(pts) - 1)
+            exp_px = np.asarray(ev.get("expected_px") or registration.project(carm, pts[k][None])[0])
+            goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px))
+            got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, obs.timestamp,
+                         goal, k == len(pts) - 1)
+            if got.kind == want["kind"]:
+                agree += 1
+            else:
+                diffs.append({"frame_index": obs.frame_index, "step": k,
+                              "recorded": want["kind"], "recorded_reason": want["reason"],
+                              "replayed": got.kind, "replayed_reason": got.reason})
+            if want["kind"] == "replan":
+                state.replans += 1
+            elif want["kind"] == "correct":
+                state.corrections += 1
+    if logger is not None:
+        logger.close()
+    return {"recording": str(rec.dir), "decisions": len(recorded), "agree": agree,
+            "differences": diffs}

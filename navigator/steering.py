@@ -1,0 +1,117 @@
+"""Steered execution: the roll of each pre-bent tool that points its bent tip along the plan.
+
+The paper's eq. (wire_rotation) gives phi_g = arctan(t_g . n / |t_g x n|), the angle of
+incidence of the wire on the wall at q_new: it does not say about which way the bent tip
+should point, and accumulating it (the faithful IK in `navigator.kinematics`) spins the wire
+by tens of degrees per step. A passive pre-bent tip is steered by where its bend points, so
+for execution we compute the roll that points the bend towards where the path turns next:
+
+- the tool's material frame is parallel-transported (Bishop frame, no twist: a torque-free
+  quasi-static wire) from the robot's clamp, where rotation 0 bends the tip towards
+  `zero_bend_direction` (a property of how the tool is loaded: `calibration/rig.toml`),
+  along the planned path to the tip at node k, giving the frame normal U_k and tangent T_k;
+- the desired bend direction b_k is the part of (q_ahead - q_k) perpendicular to T_k, with
+  q_ahead the first node at least `lookahead_mm` further along the path;
+- roll phi_k = atan2(b . (T x U), b . U), right-handed about the distal tangent (the sign
+  convention of `navigator.kinematics`), unwrapped to the nearest turn of the previous roll.
+
+Insertions are the plan's (faithful eq. d_g, d_c); only the rotations change.
+"""
+
+from __future__ import annotations
+
+import math
+from copy import deepcopy
+
+import numpy as np
+
+from navigator.loop import node_points, plan_steps
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-12 else np.zeros(3)
+
+
+def transport(u: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Parallel transport of normal u from unit tangent a to unit tangent b."""
+    den = 1.0 + float(np.dot(a, b))
+    if den > 1e-9:
+        u = u - np.dot(b, u) / den * (a + b)
+    return _unit(u - np.dot(u, b) * b)
+
+
+def bishop_frames(points: np.ndarray, start_point: np.ndarray, start_direction: np.ndarray,
+                  zero_bend_direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T (N,3), U (N,3)): arrival tangent and transported frame normal at each path node."""
+    d0 = _unit(np.asarray(start_direction, float))
+    ref = np.asarray(zero_bend_direction, float)
+    u = _unit(ref - np.dot(ref, d0) * d0)
+    if np.linalg.norm(u) == 0:
+        axis = np.eye(3)[int(np.argmin(np.abs(d0)))]
+        u = _unit(axis - np.dot(axis, d0) * d0)
+    T = np.zeros_like(points)
+    U = np.zeros_like(points)
+    prev_t, prev_p = d0, np.asarray(start_point, float)
+    for k, q in enumerate(points):
+        t = _unit(q - prev_p)
+        if np.linalg.norm(t) == 0:
+            t = prev_t
+        u = transport(u, prev_t, t)
+        T[k], U[k] = t, u
+        prev_t, prev_p = t, q
+    return T, U
+
+
+def roll_towards_deg(T: np.ndarray, U: np.ndarray, b: np.ndarray) -> float | None:
+    """Roll (deg) that bends a tip with frame (T, U) towards b; None if b is along T."""
+    b = b - np.dot(b, T) * T
+    if np.linalg.norm(b) < 1e-6:
+        return None
+    return math.degrees(math.atan2(float(np.dot(b, np.cross(T, U))), float(np.dot(b, U))))
+
+
+def _unwrap(angle: float, previous: float) -> float:
+    return previous + ((angle - previous + 180.0) % 360.0) - 180.0
+
+
+def steering_rolls_deg(points: np.ndarray, T: np.ndarray, U: np.ndarray,
+                       lookahead_mm: float) -> np.ndarray:
+    """(N,) roll (deg, unwrapped) to hold while the tip is at node k heading to k+1."""
+    n = len(points)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    rolls = np.zeros(n)
+    prev = 0.0
+    for k in range(n):
+        j = int(np.searchsorted(s, s[k] + lookahead_mm))
+        j = min(max(j, k + 1), n - 1)
+        phi = roll_towards_deg(T[k], U[k], points[j] - points[k]) if j > k else None
+        prev = prev if phi is None else _unwrap(phi, prev)
+        rolls[k] = prev
+    return rolls
+
+
+def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 8.0) -> dict:
+    """A copy of the plan (dict) whose steps roll the guidewire (and the catheter on
+    launches) so the bent tips point along the path; insertions unchanged."""
+    d = plan if isinstance(plan, dict) else plan.to_dict()
+    d = deepcopy(d)
+    pts = node_points(d)
+    start = np.asarray(d.get("start_point") or pts[0], float)
+    direction = np.asarray(d.get("start_direction") or (pts[1] - pts[0]), float)
+    T, U = bishop_frames(pts, start, direction, np.asarray(zero_bend_direction, float))
+    rolls = steering_rolls_deg(pts, T, U, lookahead_mm)
+    steps = plan_steps(d)
+    cath = 0.0
+    for i, step in enumerate(steps):
+        prev_abs = dict(step["absolute"])
+        step["absolute"]["guidewire_rotation_deg"] = float(rolls[i])
+        if step.get("primitive") == "launch":
+            cath = float(rolls[i])
+        step["absolute"]["catheter_rotation_deg"] = cath
+        before = steps[i - 1]["absolute"] if i else dict.fromkeys(prev_abs, 0.0)
+        step["relative"] = {a: step["absolute"][a] - before[a] for a in step["absolute"]}
+    d["steps"] = steps
+    d["execution"] = {"rotation": "steered", "lookahead_mm": lookahead_mm,
+                      "zero_bend_direction": [float(x) for x in zero_bend_direction]}
+    return d
