@@ -132,6 +132,19 @@ def goal_checker(anatomy, target: str, registration, carm):
     return at_goal
 
 
+def observability(carm, min_exposed_mm: float = 8.0, margin_px: float = 10.0):
+    """observable(expected_px, axes): the node projects into the detector and the wire
+    sticks out of the catheter by at least `min_exposed_mm` (else it cannot be segmented)."""
+    w, h = carm.detector_px
+
+    def observable(px, axes) -> bool:
+        inside = margin_px <= px[0] < w - margin_px and margin_px <= px[1] < h - margin_px
+        exposed = axes["guidewire_insertion_mm"] - axes["catheter_insertion_mm"]
+        return bool(inside and exposed >= min_exposed_mm)
+
+    return observable
+
+
 def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
     """Ground truth: the tip's nearest wall face is a goal face of the target."""
     from navigator.geometry import closest_points
@@ -141,6 +154,17 @@ def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
     goal, _avoid = ctx.masks_for(anatomy, target.upper(), None)
     _q, face, _d = closest_points(ctx.S, np.asarray(tip_mm, float)[None])
     return bool(goal[int(np.asarray(face)[0])])
+
+
+def inside_point(anatomy, p: np.ndarray, depth_mm: float = 1.0) -> np.ndarray:
+    """The point `depth_mm` inside the lumen from the wall point nearest p (a back-projected
+    tip with registration error may lie just outside the wall)."""
+    from navigator.geometry import closest_points
+    from navigator.planning.planner import context
+
+    S = context(anatomy).S
+    q, face, _d = closest_points(S, np.asarray(p, float)[None])
+    return q[0] - depth_mm * S.normals[int(face[0])]
 
 
 def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
@@ -302,8 +326,11 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         perception = Perception(source, carm, registration, anatomy, on_frame=sinks.frame)
 
         def replan(start_mm, direction):
-            p = make_plan(anatomy, cfg.target, cfg.seed + 1, start_mm, direction,
-                          cfg.replan_iterations)
+            try:
+                p = make_plan(anatomy, cfg.target, cfg.seed + 1, inside_point(anatomy, start_mm),
+                              direction, cfg.replan_iterations)
+            except InputError:
+                return None
             if not p.success:
                 return None
             new = execution_plan(p, cfg.rotation, zero_bend)
@@ -318,7 +345,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               mm_per_px=float(carm.mm_per_px_at_isocentre),
                               at_goal=goal_checker(anatomy, cfg.target, registration, carm),
                               replan=replan if cfg.closed_loop else None, limits=limits,
-                              sink=sinks.event)
+                              sink=sinks.event, observable=observability(carm))
         loop_ref.append(loop)
         say(f"executing {len(exec_plan['steps'])} steps "
             f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")

@@ -40,13 +40,17 @@ class LoopLimits:
 
     correct_mm: float = 1.0        # above: re-issue the remaining steps from the real tip
     replan_mm: float = 3.0         # above: replan from the observed tip
-    max_deviation_mm: float = 8.0  # above: hold
+    max_deviation_mm: float = 20.0  # above: hold (the tip is lost in the anatomy)
     goal_mm: float | None = None   # tip within this of the goal point is the goal (None: plan's)
     tip_lost_s: float = 1.5        # tip not seen this long: hold
     no_frame_s: float = 2.0        # no frame this long: hold
     move_timeout_s: float = 30.0
     max_replans: int = 5
+    max_retries: int = 6           # retract-and-rotate attempts at one trouble spot
+    retract_mm: float = 6.0        # how far behind the last good node a retry pulls back
+    max_rotation_step_deg: float = 90.0  # larger rotations are sent as several moves
     max_corrections: int = 200
+    max_correction_mm: float = 10.0  # largest insertion change of one correction
     max_steps: int = 400           # commands sent, corrections included
 
     def __post_init__(self) -> None:
@@ -72,7 +76,7 @@ class Observation:
 class Decision:
     """One decision of the loop and the inputs it was taken from."""
 
-    kind: str                      # continue | correct | replan | goal | hold
+    kind: str                      # continue | correct | retry | replan | goal | hold
     step: int
     reason: str
     deviation_mm: float = float("nan")
@@ -95,6 +99,15 @@ class LoopState:
     commands: int = 0
     last_seen: float = 0.0         # monotonic time the tip was last found
     last_frame: float = 0.0        # monotonic time of the last frame
+    good_step: int = -1            # last step after which the tip was on the plan
+    retries: int = 0               # retract-and-rotate attempts at the current trouble spot
+    trouble_step: int = -1         # the step where the tip left the plan
+    roll_offset_deg: float = 0.0   # added to the guidewire roll since the last retry
+    last_axes: dict | None = None  # the last target sent
+
+
+# roll offsets (deg) tried one after the other when the tip leaves the plan
+RETRY_ROLLS_DEG = (45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 
 
 class Observer(Protocol):
@@ -134,10 +147,27 @@ def along_path_shortfall_mm(tip_mm: np.ndarray, points: np.ndarray, k: int) -> f
     return float(np.dot(points[k] - np.asarray(tip_mm, float), seg / norm))
 
 
+def lateral_px(tip_px: np.ndarray, path_px: np.ndarray) -> float:
+    """Distance (px) from the tip to the projected path polyline (N, 2)."""
+    p = np.asarray(tip_px, float)
+    if len(path_px) == 1:
+        return float(np.linalg.norm(p - path_px[0]))
+    a, b = path_px[:-1], path_px[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab),
+                                                               1e-12), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+
 def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            points: np.ndarray, k: int, mm_per_px: float, limits: LoopLimits,
-           state: LoopState, now: float, at_goal: bool, last_step: bool) -> Decision:
-    """The loop's decision after executing the step that should bring the tip to node k."""
+           state: LoopState, now: float, at_goal: bool, last_step: bool,
+           path_px: np.ndarray | None = None) -> Decision:
+    """The loop's decision after executing the step that should bring the tip to node k.
+
+    A tip that is off only along the planned path (behind or ahead, within replan_mm of the
+    projected path `path_px`) is corrected by insertion; one off to the side is retried
+    (retract and rotate) and then replanned."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
@@ -155,7 +185,11 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     if dev > limits.max_deviation_mm:
         return Decision("hold", k, f"tip {dev:.2f} mm from the plan (limit "
                         f"{limits.max_deviation_mm} mm)", dev, short, stop=DEVIATION)
-    if dev > limits.replan_mm:
+    side = dev if path_px is None else lateral_px(obs.tip_px, path_px[:k + 3]) * mm_per_px
+    if side > limits.replan_mm:
+        if state.retries < limits.max_retries:
+            return Decision("retry", k, f"tip {dev:.2f} mm from the plan: retract and rotate "
+                            f"(attempt {state.retries + 1} of {limits.max_retries})", dev, short)
         if state.replans >= limits.max_replans:
             return Decision("hold", k, f"tip {dev:.2f} mm from the plan after "
                             f"{state.replans} replans", dev, short, stop=DEVIATION)
@@ -163,6 +197,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     if dev > limits.correct_mm and abs(short) > 0.25 * limits.correct_mm:
         if state.corrections >= limits.max_corrections:
             return Decision("hold", k, "too many corrections", dev, short, stop=DEVIATION)
+        short = float(np.clip(short, -limits.max_correction_mm, limits.max_correction_mm))
         return Decision("correct", k, f"tip {dev:.2f} mm off, {short:+.2f} mm along the path",
                         dev, short)
     if last_step:
@@ -175,6 +210,7 @@ def target_axes(step: dict, state: LoopState) -> dict:
     accumulated insertion correction."""
     out = {a: float(step["absolute"][a]) + state.base[a] for a in AXES}
     out["guidewire_insertion_mm"] += state.insertion_offset_mm
+    out["guidewire_rotation_deg"] += state.roll_offset_deg
     return out
 
 
@@ -202,13 +238,17 @@ class NavigationLoop:
 
     robot: navigator.robot.base.Robot; observer: Observer; project: (N,3) mm -> (N,2) px;
     at_goal: (3,) mm or None, (2,) px -> bool; replan: (start_mm (3,), direction (3,)) ->
-    plan or None; sink: called with every event dict (recording, rerun).
+    plan or None; sink: called with every event dict (recording, rerun); observable:
+    (expected_px (2,), axes dict) -> bool, whether the tip can be seen there at all (inside
+    the field of view, wire out of the catheter): where not, the step runs open loop.
     """
 
     def __init__(self, robot, observer: Observer, plan, project: Callable,
                  mm_per_px: float, at_goal: Callable, replan: Callable | None = None,
                  limits: LoopLimits = LoopLimits(), sink: Callable[[dict], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic,
+                 observable: Callable[[np.ndarray, dict], bool] | None = None):
+        self.observable = observable or (lambda px, axes: True)
         self.robot, self.observer, self.project = robot, observer, project
         self.mm_per_px, self.at_goal, self.replan_fn = mm_per_px, at_goal, replan
         self.limits, self.sink, self.clock = limits, sink or (lambda e: None), clock
@@ -223,6 +263,11 @@ class NavigationLoop:
         self.points = node_points(plan)
         self.steps = plan_steps(plan)
         self.points_px = np.asarray(self.project(self.points), float)
+
+    def _counters(self) -> dict:
+        """The state a decision depends on besides the observation (for replay)."""
+        st = self.state
+        return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections}
 
     def _emit(self, kind: str, **data) -> None:
         self.sink({"type": kind, "t": self.clock(), **data})
@@ -260,34 +305,58 @@ class NavigationLoop:
                        self.latencies_ms, self.replan_ms)
 
     def _command(self, axes: dict, move_id: str, arrival: float | None) -> None:
+        """Send one target (split into moves of at most max_rotation_step_deg) and wait."""
         from navigator.robot.base import AxisPositions
 
+        st = self.state
         if arrival is not None:
             self.latencies_ms.append((self.clock() - arrival) * 1e3)
-        self._emit("command", move_id=move_id, axes=axes,
-                   latency_ms=self.latencies_ms[-1] if arrival is not None else None)
-        self.robot.move(AxisPositions(**axes), move_id)
-        self.state.commands += 1
-        self.robot.wait_idle(self.limits.move_timeout_s)
+        prev = st.last_axes or dict.fromkeys(AXES, 0.0)
+        turn = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_deg"))
+        parts = max(1, int(np.ceil(turn / self.limits.max_rotation_step_deg)))
+        for i in range(1, parts + 1):
+            target = {a: prev[a] + (axes[a] - prev[a]) * i / parts for a in AXES}
+            mid = move_id if i == parts else f"{move_id}-part{i}"
+            self._emit("command", move_id=mid, axes=target,
+                       latency_ms=self.latencies_ms[-1] if arrival is not None else None)
+            self.robot.move(AxisPositions(**target), mid)
+            st.commands += 1
+            self.robot.wait_idle(self.limits.move_timeout_s)
+        st.last_axes = dict(axes)
 
-    def _observe_until_decided(self, t_cmd: float, k: int) -> tuple[Observation, Decision]:
-        """Observe after a command until a decision other than 'coast on a missed tip'."""
+    def _observe_until_decided(self, t_cmd: float, k: int,
+                               axes: dict) -> tuple[Observation, Decision]:
+        """Observe after a command until a decision other than 'coast on a missed tip'.
+        The lost-tip and no-frame clocks run from the end of the motion."""
         st, lim = self.state, self.limits
+        st.last_seen = max(st.last_seen, t_cmd)
+        st.last_frame = max(st.last_frame, t_cmd)
+        expect = bool(self.observable(self.points_px[k], axes))
         while True:
             obs = self.observer.observe(after=t_cmd)
             now = self.clock()
             if obs.event == "" and obs.frame_index >= 0:
                 st.last_frame = now
-            if obs.found:
+            if obs.found or not expect:
                 st.last_seen = now
+            if not expect and not obs.found and obs.event == "":
+                dec = Decision("continue", k, "tip not observable here (outside the view or "
+                               "inside the catheter): open loop")
+                self.decisions.append(dec.to_dict())
+                self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
+                           tip_px=None, tip_mm=None,
+                           expected_px=list(map(float, self.points_px[k])),
+                           state=self._counters(), observable=False)
+                return obs, dec
             at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
-                         self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1)
+                         self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
+                         self.points_px)
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
                        tip_mm=None if obs.tip_mm is None else list(map(float, obs.tip_mm)),
-                       expected_px=list(map(float, self.points_px[k])))
+                       expected_px=list(map(float, self.points_px[k])), state=self._counters())
             if obs.found or dec.kind != "continue":
                 return obs, dec
 
@@ -302,18 +371,43 @@ class NavigationLoop:
             k = st.step + 1  # node the step should bring the tip to
             axes = target_axes(self.steps[st.step], st)
             self._command(axes, f"plan{st.replans}-step{st.step}-c{st.commands}", arrival)
-            obs, dec = self._observe_until_decided(self.clock(), k)
+            obs, dec = self._observe_until_decided(self.clock(), k, axes)
             arrival = obs.arrival or self.clock()
             if dec.kind in ("goal", "hold"):
                 return dec.stop, dec.reason
+            if st.step > st.trouble_step and dec.kind == "continue":
+                st.retries = 0
             if dec.kind == "continue":
+                if obs.found and dec.deviation_mm <= lim.correct_mm:
+                    st.good_step = st.step
                 st.step += 1
+            elif dec.kind == "retry":
+                self._retry(axes)
             elif dec.kind == "correct":
                 st.corrections += 1
                 st.insertion_offset_mm += dec.shortfall_mm
             elif dec.kind == "replan":
                 if not self._replan(obs, axes):
                     return PLAN_FAILED, "replanning from the observed tip found no path"
+
+    def _retry(self, axes: dict) -> None:
+        """Pull the wire back behind the last good node, turn it by the next roll offset,
+        and execute again from there."""
+        st = self.state
+        st.trouble_step = max(st.trouble_step, st.step)
+        st.roll_offset_deg = RETRY_ROLLS_DEG[st.retries % len(RETRY_ROLLS_DEG)]
+        st.retries += 1
+        g = st.good_step
+        back = target_axes(self.steps[g], st) if g >= 0 else dict(axes)
+        back["guidewire_insertion_mm"] = max(
+            back["guidewire_insertion_mm"] - self.limits.retract_mm,
+            back["catheter_insertion_mm"] + 0.0)
+        if g < 0:
+            back["guidewire_rotation_deg"] = st.base["guidewire_rotation_deg"] + st.roll_offset_deg
+        self._emit("retry", attempt=st.retries, roll_offset_deg=st.roll_offset_deg,
+                   back_to_step=g)
+        self._command(back, f"plan{st.replans}-retry{st.retries}-c{st.commands}", None)
+        st.step = g + 1
 
     def _replan(self, obs: Observation, axes: dict) -> bool:
         """Plan again from the observed tip; the new plan's steps start at the current axes."""

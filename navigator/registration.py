@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +37,8 @@ class Registration:
     t: np.ndarray                      # (3,)
     method: str = "identity"           # identity | similarity2d | pnp
     labels: tuple[str, ...] = ()
-    residuals_px: np.ndarray = np.zeros(0)
-    residuals_mm: np.ndarray = np.zeros(0)
+    residuals_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    residuals_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @staticmethod
     def identity() -> "Registration":

@@ -76,23 +76,24 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
             logger.log_tip(obs.timestamp, obs.tip_mm)
         for ev in by_frame.get(obs.frame_index, []):
             want = ev["decision"]
+            for key, val in (ev.get("state") or {}).items():
+                setattr(state, key, int(val))
             k = int(want["step"])
             pts = node_points(plans.get(frame_plan.get(obs.frame_index, 0), plans[0]))
             k = min(k, len(pts) - 1)
             exp_px = np.asarray(ev.get("expected_px") or registration.project(carm, pts[k][None])[0])
             goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px))
+            if ev.get("observable") is False:
+                agree += want["kind"] == "continue"
+                continue
             got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, obs.timestamp,
-                         goal, k == len(pts) - 1)
+                         goal, k == len(pts) - 1, registration.project(carm, pts))
             if got.kind == want["kind"]:
                 agree += 1
             else:
                 diffs.append({"frame_index": obs.frame_index, "step": k,
                               "recorded": want["kind"], "recorded_reason": want["reason"],
                               "replayed": got.kind, "replayed_reason": got.reason})
-            if want["kind"] == "replan":
-                state.replans += 1
-            elif want["kind"] == "correct":
-                state.corrections += 1
     if logger is not None:
         logger.close()
     return {"recording": str(rec.dir), "decisions": len(recorded), "agree": agree,

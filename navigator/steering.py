@@ -15,7 +15,10 @@ for execution we compute the roll that points the bend towards where the path tu
 - roll phi_k = atan2(b . (T x U), b . U), right-handed about the distal tangent (the sign
   convention of `navigator.kinematics`), unwrapped to the nearest turn of the previous roll.
 
-Insertions are the plan's (faithful eq. d_g, d_c); only the rotations change.
+The guidewire insertions are the plan's (faithful eq. d_g). The catheter follows the wire
+`follow_gap_mm` behind its tip (never behind the plan's d_c), turned like the wire: in the
+twin, a wire alone runs straight from the descending aorta into the LSA whatever its roll,
+while a wire backed by the angled catheter follows the arch (measured, see the README).
 """
 
 from __future__ import annotations
@@ -91,9 +94,11 @@ def steering_rolls_deg(points: np.ndarray, T: np.ndarray, U: np.ndarray,
     return rolls
 
 
-def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 8.0) -> dict:
-    """A copy of the plan (dict) whose steps roll the guidewire (and the catheter on
-    launches) so the bent tips point along the path; insertions unchanged."""
+def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 8.0,
+                 follow_gap_mm: float | None = 10.0) -> dict:
+    """A copy of the plan (dict) whose steps roll both tools so the bent tips point along
+    the path, with the catheter following the wire `follow_gap_mm` behind (None: the plan's
+    catheter insertions)."""
     d = plan if isinstance(plan, dict) else plan.to_dict()
     d = deepcopy(d)
     pts = node_points(d)
@@ -105,13 +110,19 @@ def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 8.0) -> dict:
     cath = 0.0
     for i, step in enumerate(steps):
         prev_abs = dict(step["absolute"])
-        step["absolute"]["guidewire_rotation_deg"] = float(rolls[i])
-        if step.get("primitive") == "launch":
+        ab = step["absolute"]
+        ab["guidewire_rotation_deg"] = float(rolls[i])
+        if follow_gap_mm is not None:
+            ab["catheter_insertion_mm"] = max(ab["catheter_insertion_mm"],
+                                              ab["guidewire_insertion_mm"] - follow_gap_mm)
             cath = float(rolls[i])
-        step["absolute"]["catheter_rotation_deg"] = cath
+        elif step.get("primitive") == "launch":
+            cath = float(rolls[i])
+        ab["catheter_rotation_deg"] = cath
         before = steps[i - 1]["absolute"] if i else dict.fromkeys(prev_abs, 0.0)
         step["relative"] = {a: step["absolute"][a] - before[a] for a in step["absolute"]}
     d["steps"] = steps
     d["execution"] = {"rotation": "steered", "lookahead_mm": lookahead_mm,
+                      "follow_gap_mm": follow_gap_mm,
                       "zero_bend_direction": [float(x) for x in zero_bend_direction]}
     return d

@@ -157,7 +157,8 @@ def test_large_deviation_replans_from_observed_tip_and_rebases_steps():
             n["point"][2] += start_mm[2]
         return plan
 
-    out = make_loop(robot, obs, clock, replan=replan, plan=straight_plan(n=6, step_mm=4.0)).run()
+    out = make_loop(robot, obs, clock, replan=replan, plan=straight_plan(n=6, step_mm=4.0),
+                    max_retries=0).run()
     assert calls[0][2] == pytest.approx(4.0)
     assert len(calls) == 1 and out.replans == 1
     assert out.stop == L.GOAL
@@ -168,7 +169,7 @@ def test_large_deviation_replans_from_observed_tip_and_rebases_steps():
 def test_replan_that_finds_nothing_stops_with_plan_failed():
     clock, robot = Clock(), FakeRobot()
     obs = TipFollowsInsertion(robot, clock, lateral_mm=4.0)
-    out = make_loop(robot, obs, clock, replan=lambda s, d: None).run()
+    out = make_loop(robot, obs, clock, replan=lambda s, d: None, max_retries=1).run()
     assert out.stop == L.PLAN_FAILED and robot.held
 
 
@@ -192,6 +193,39 @@ def test_decide_is_pure_and_classifies_by_thresholds():
 
     kinds = [L.decide(at(dz, dx), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False,
                       False).kind for dz, dx in [(0.2, 0), (-2.0, 0), (0, 5.0), (0, 9.0)]]
-    assert kinds == ["continue", "correct", "replan", "hold"]
+    assert kinds == ["continue", "correct", "retry", "hold"]
+    st.retries = lim.max_retries
+    assert L.decide(at(0, 5.0), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False,
+                    False).kind == "replan"
     short = L.decide(at(-2.0), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False, False)
     assert short.shortfall_mm == pytest.approx(2.0)
+
+
+class RollSensitiveTip(TipFollowsInsertion):
+    """Past z = 6 mm the tip only stays on the plan when the wire is rolled by -45 deg
+    from the plan's roll (it takes the wrong branch otherwise)."""
+
+    def observe(self, after):
+        roll = self.robot.rotation
+        self.lateral = 0.0 if self.robot.insertion <= 6.0 or abs(roll + 45.0) < 1e-6 else 5.0
+        return super().observe(after)
+
+
+class RollRobot(FakeRobot):
+    rotation = 0.0
+
+    def move(self, target, move_id):
+        super().move(target, move_id)
+        self.rotation = target.guidewire_rotation_deg
+
+
+def test_tip_leaving_the_plan_retracts_rotates_and_retries_until_on_track():
+    clock, robot = Clock(), RollRobot()
+    out = make_loop(robot, RollSensitiveTip(robot, clock), clock).run()
+    assert out.stop == L.GOAL
+    retracts = [m for m in robot.moves if "retry" in m[0]]
+    assert len(retracts) == 2  # +45 failed, -45 worked
+    assert retracts[0][1].guidewire_insertion_mm < 4.0  # pulled back behind the good node
+    assert robot.moves[-1][1].guidewire_rotation_deg == pytest.approx(-45.0)
+    assert len({m[0] for m in robot.moves}) == len(robot.moves)
+    assert len({m[1] for m in robot.moves}) == len(robot.moves)

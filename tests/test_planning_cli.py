@@ -62,7 +62,8 @@ def test_tools_check_reports_the_bound_for_every_catheter_on_the_route(capsys):
 def test_bench_planner_smoke_writes_csv_plot_and_summary(tmp_path, capsys):
     code, out, _ = run(capsys, "bench", "planner", "--trials", "2", "--iterations", "4000",
                        "--anatomies", "classic", "--targets", "lcca,rcca", "--jobs", "1",
-                       "--reference-trials", "1", "--out", str(tmp_path), "--json")
+                       "--reference-trials", "1", "--fixed-iterations", "500", "--out", str(tmp_path),
+                       "--json")
     assert code == 0
     s = json.loads(out)
     for f in ("planner_trials.csv", "planner_success.png", "planner_summary.json"):
@@ -71,6 +72,8 @@ def test_bench_planner_smoke_writes_csv_plot_and_summary(tmp_path, capsys):
     assert pair["trials"] == 2 and 0 <= pair["success_rate"] <= 1
     assert pair["mean_us_per_iteration_fast"] > 0
     assert pair["mean_us_per_iteration_reference"] > 0 and pair["reference_same_result"]
+    fb = s["fixed_budget"]["classic"]
+    assert fb["same_tree"] and fb["us_per_iteration_reference"] > 0 and fb["tree_size"] > 1
     rows = (tmp_path / "planner_trials.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 2 + 2 * 1   # header, fast trials, reference trials
 

@@ -1,6 +1,5 @@
 """The planner end to end: phantoms, determinism, backends, goal/avoid rules, start node."""
 
-import math
 
 import numpy as np
 import pytest
@@ -146,3 +145,15 @@ def test_replanning_from_a_point_on_a_previous_path_reaches_the_goal(phantoms):
     p = plan(an, "RCCA", start_point=base.points[i] - 0.5 * np.array(base.nodes[i].normal),
              start_direction=d, params=PlannerParams(seed=1))
     assert p.success and np.linalg.norm(p.points[0] - base.points[i]) < 1.0
+
+
+def test_root_direction_follows_the_wall_for_a_glancing_contact_and_is_free_for_a_steep_one():
+    from navigator.planning.planner import root_direction
+
+    n = np.array([0.0, 0, 1])
+    glancing = np.array([1.0, 0, 0.5])          # 26.6 deg onto the wall
+    v = root_direction(glancing, n, tau_bend_deg=60)
+    assert np.allclose(v, [1, 0, 0])
+    steep = np.array([0.3, 0, 1.0])             # 73 deg onto the wall, steeper than tau
+    assert np.all(root_direction(steep, n, tau_bend_deg=60) == 0)
+    assert np.linalg.norm(root_direction(steep, n, tau_bend_deg=80)) == pytest.approx(1.0)

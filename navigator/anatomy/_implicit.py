@@ -162,9 +162,19 @@ def decimate(verts: np.ndarray, faces: np.ndarray, target: int, caps: list[Cap] 
     if len(faces) > target * 1.02:
         import igl
 
+        plane = np.full(len(verts), -1, dtype=np.int64)  # which cap plane a vertex is on
+        for c_i, cap in enumerate(caps):
+            on = np.abs((verts - cap.center) @ cap.normal) < tol
+            on &= np.linalg.norm(verts - cap.center, axis=1) < 1.5 * cap.radius + 2 * h
+            plane[on] = c_i
         out = igl.qslim(np.asfortranarray(verts), np.asfortranarray(faces.astype(np.int32)),
                         int(target))
-        verts, faces = _clean(np.asarray(out[0], np.float64), np.asarray(out[1], np.int64))
+        v2 = np.array(out[0], dtype=np.float64)
+        born = plane[np.asarray(out[3], dtype=np.int64)]
+        for c_i, cap in enumerate(caps):  # vertices born on a cap stay exactly on it
+            sel = born == c_i
+            v2[sel] -= np.outer((v2[sel] - cap.center) @ cap.normal, cap.normal)
+        verts, faces = _clean(v2, np.asarray(out[1], np.int64))
         faces = _flip_slivers(verts, faces)
     return np.ascontiguousarray(verts), np.ascontiguousarray(faces)
 
@@ -497,14 +507,14 @@ def cut_caps(verts: np.ndarray, faces: np.ndarray, caps: list[Cap], h: float,
 
 
 def _mark_caps(verts, faces, caps, tol, rim):
-    """Snap near-plane vertices of each cap onto its plane; (F,) bool cap faces."""
+    """(F,) bool: faces with all corners within `tol` of one cap plane, inside its disc
+    (plus `rim` mm), facing out of it."""
     on_cap = np.full(len(verts), -1, dtype=np.int64)
     for c_i, cap in enumerate(caps):
         rel = verts - cap.center
         dist = rel @ cap.normal
         radial = np.linalg.norm(rel - np.outer(dist, cap.normal), axis=1)
         near = (np.abs(dist) < tol) & (radial < cap.radius + rim)
-        verts[near] -= np.outer(dist[near], cap.normal)
         on_cap[near] = c_i
     lab = on_cap[faces]
     same = (lab[:, 0] >= 0) & (lab[:, 0] == lab[:, 1]) & (lab[:, 1] == lab[:, 2])
@@ -512,7 +522,7 @@ def _mark_caps(verts, faces, caps, tol, rim):
     cr = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
     nrm = cr / np.maximum(np.linalg.norm(cr, axis=1, keepdims=True), 1e-300)
     cap_n = np.array([c.normal for c in caps]) if caps else np.zeros((1, 3))
-    aligned = np.einsum("ij,ij->i", nrm, cap_n[np.maximum(lab[:, 0], 0)]) > 0.5
+    aligned = np.einsum("ij,ij->i", nrm, cap_n[np.maximum(lab[:, 0], 0)]) > 0.9
     return same & aligned
 
 
@@ -521,8 +531,9 @@ def mesh_tubes(tubes: list[Tube], faces: int, h: float | None = None,
     """(vertices (V,3) mm, faces (F,3) int64, cap_faces (F,) bool, h mm) of a tube network.
 
     The grid spacing is chosen so marching cubes gives about `oversample * faces` faces,
-    never coarser than `h_max` (which must resolve the thinnest tube); quadric decimation
-    then reaches `faces`.
+    never coarser than `h_max` (which must resolve the thinnest tube). Pipeline: field ->
+    marching cubes -> Taubin smoothing (removes the voxel staircase) -> exact flat caps cut
+    at the planes -> quadric decimation to `faces` -> folded pairs flipped open.
     """
     from skimage.measure import marching_cubes
 
@@ -545,26 +556,13 @@ def mesh_tubes(tubes: list[Tube], faces: int, h: float | None = None,
         tri = tri[:, ::-1].copy()
     caps = tube_caps(tubes)
     verts = taubin_smooth(verts, tri, np.zeros(len(verts), dtype=bool))
-    if faces >= 8000 or len(tri) <= faces:
-        # fine: cut exact caps, then decimate the walls with the rims held
-        verts, tri = cut_caps(verts, tri, caps, h)
-        verts, tri = decimate(verts, tri, faces, caps, h)
-        tri = _unfold(verts, tri)
-    else:
-        # coarse: decimate the ends run on past the caps, then cut the caps; the cut adds
-        # faces, so a second pass aims lower by what the first one added
-        v0, f0 = decimate(verts, tri, max(4 * faces, 12000))
-        for goal in (faces, None):
-            v1, f1 = decimate(v0, f0, goal)
-            v1, f1 = cut_caps(v1, f1, caps, h, snap=0.25 * h)
-            if goal is not None and abs(len(f1) - faces) > 0.02 * faces:
-                v0_goal = max(16, faces - (len(f1) - faces))
-                v1, f1 = decimate(v0, f0, v0_goal)
-                v1, f1 = cut_caps(v1, f1, caps, h, snap=0.25 * h)
-            break
-        verts, tri = v1, _unfold(v1, _flip_slivers(v1, f1))
+    # cut exact caps, then decimate the walls with the rims held (and, below ~12k faces,
+    # qslim keeping the vertices born on a cap on its plane)
+    verts, tri = cut_caps(verts, tri, caps, h, snap=0.05 * h)
+    verts, tri = decimate(verts, tri, faces, caps, h)
+    tri = _unfold(verts, _flip_slivers(verts, tri, rel=1e-3))
     verts = np.ascontiguousarray(verts)
-    cap_faces = _mark_caps(verts, tri, caps, tol=1e-3 * h, rim=2 * h)
+    cap_faces = _mark_caps(verts, tri, caps, tol=0.25 * h, rim=2 * h)
     return verts, np.ascontiguousarray(tri), cap_faces, h
 
 

@@ -43,6 +43,9 @@ class SegmentParams:
     min_wire_mm: float = 1.5        # shortest visible wire beyond the catheter
     catheter_probe_mm: float = 0.58 # lateral probe: beyond a 0.038" wire's radius, inside a 4 F catheter
     catheter_ratio: float = 0.2     # darkness at the probe / at the centre above this: catheter
+    catheter_probe_max_mm: float = 0.8  # ... but inside a 5 F catheter
+    wire_max_fwhm_mm: float = 1.05  # a path this wide (FWHM) everywhere is a catheter (0.038" < 1 mm)
+    catheter_step_t: float = 6.0    # t statistic of the catheter's darkness beside the path
     trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
     catheter_max_mm: float = 2.4    # widest catheter expected (7 F): the background lies beyond
     profile_half_full: float = 14.0 # lateral profile half-length (full-res px)
@@ -69,7 +72,8 @@ class WireDetection:
              "centerline_px": [[round(float(a), 2), round(float(b), 2)] for a, b in self.centerline_px],
              "catheter_tip_px": (None if not np.isfinite(self.catheter_tip_px).all()
                                  else [round(float(v), 2) for v in self.catheter_tip_px]),
-             "width_px": round(float(self.width_px), 3), "score": round(float(self.score), 2)}
+             "width_px": round(float(self.width_px), 3) if np.isfinite(self.width_px) else None,
+             "score": round(float(self.score), 2)}
         if mm_per_px is not None and self.found:
             seg = np.linalg.norm(np.diff(self.centerline_px, axis=0), axis=1).sum()
             d["visible_wire_mm"] = round(float(seg * mm_per_px), 2)
@@ -391,15 +395,25 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
     t2 = time.perf_counter()
     if best < 0:
         return _not_found("no tool above the noise", {"ridge": (t1 - t0) * 1e3, "label": (t2 - t1) * 1e3})
-    comp_full, box, merged = _link_components(lab, stats, z, best, p)
-    x0, y0 = box[0], box[1]
-    sl = (slice(box[1], box[3]), slice(box[0], box[2]))
-    comp = comp_full[sl].astype(bool)
-    mean_z = float(z[sl][comp].mean())
     from skimage.morphology import skeletonize
 
-    skel = skeletonize(np.pad(comp, 1))[1:-1, 1:-1]
-    path_rc = _longest_path(skel)
+    bx, by, bw, bh = stats[best, :4]
+    box = [bx, by, bx + bw, by + bh]
+    comp_full = np.zeros(lab.shape, np.uint8)
+    comp_full[by:by + bh, bx:bx + bw] = lab[by:by + bh, bx:bx + bw] == best
+    merged = {int(best)}
+    for _ in range(4):       # skeleton path; join strong components near its two ends; repeat
+        x0, y0 = box[0], box[1]
+        sl = (slice(box[1], box[3]), slice(box[0], box[2]))
+        comp = comp_full[sl].astype(bool)
+        skel = skeletonize(np.pad(comp, 1))[1:-1, 1:-1]
+        path_rc = _longest_path(skel)
+        if len(path_rc) < 2:
+            break
+        ends = [(int(path_rc[0, 1] + x0), int(path_rc[0, 0] + y0)), (int(path_rc[-1, 1] + x0), int(path_rc[-1, 0] + y0))]
+        if not _link_near(comp_full, box, lab, stats, z, ends, merged, p):
+            break
+    mean_z = float(z[sl][comp].mean())
     t3 = time.perf_counter()
     timings = {"ridge": (t1 - t0) * 1e3, "label": (t2 - t1) * 1e3, "path": (t3 - t2) * 1e3}
     if len(path_rc) < 3:
@@ -433,51 +447,38 @@ def _trim_weak_ends(path: np.ndarray, zmax: np.ndarray, frac: float, window: int
     return path[lo:hi]
 
 
-def _link_components(lab, stats, z, best, p: SegmentParams, radius: int = 10, rounds: int = 4):
-    """(mask (H, W) bool, merged labels): the tool component joined with strong components
-    that come within `radius` px of one of its extreme points (bridged by a straight line),
-    so a wire broken by a low-contrast gap stays one path. Works on bounding-box crops."""
+def _link_near(mask, box, lab, stats, z, ends, merged, p: SegmentParams, radius: int = 20) -> bool:
+    """Join into `mask` (in place, `box` grown) the strongest component with a pixel within
+    `radius` px of each end point (bridged by a straight line): a wire broken by a low-contrast
+    gap (e.g. where it leaves the catheter) stays one path. True when something was joined."""
     h, w = lab.shape
-    merged = {int(best)}
-    bx, by, bw, bh = stats[best, :4]
-    box = [bx, by, bx + bw, by + bh]
-    mask = np.zeros((h, w), np.uint8)
-    mask[by:by + bh, bx:bx + bw] = lab[by:by + bh, bx:bx + bw] == best
-    for _ in range(rounds):
-        ys, xs = np.nonzero(mask[box[1]:box[3], box[0]:box[2]])
-        pts = np.stack([xs + box[0], ys + box[1]], axis=1)
-        c = pts.mean(0)
-        e1 = pts[np.argmax(((pts - c) ** 2).sum(1))]
-        e2 = pts[np.argmax(((pts - e1) ** 2).sum(1))]
-        grew = False
-        for e in (e1, e2):
-            x0, x1 = max(0, e[0] - radius), min(w, e[0] + radius + 1)
-            y0, y1 = max(0, e[1] - radius), min(h, e[1] + radius + 1)
-            win = lab[y0:y1, x0:x1]
-            best_c, best_s, best_q = -1, 0.0, None
-            for cnd in np.unique(win):
-                cnd = int(cnd)
-                if cnd == 0 or cnd in merged or stats[cnd, cv2.CC_STAT_AREA] < 6:
-                    continue
-                cx, cy, cw, ch = stats[cnd, :4]
-                zc = z[cy:cy + ch, cx:cx + cw][lab[cy:cy + ch, cx:cx + cw] == cnd]
-                if zc.max() < p.z_high:
-                    continue
-                if zc.sum() > best_s:
-                    wy, wx = np.nonzero(win == cnd)
-                    k = np.argmin((wx + x0 - e[0]) ** 2 + (wy + y0 - e[1]) ** 2)
-                    best_c, best_s, best_q = cnd, float(zc.sum()), (int(wx[k] + x0), int(wy[k] + y0))
-            if best_c > 0:
-                cx, cy, cw, ch = stats[best_c, :4]
-                mask[cy:cy + ch, cx:cx + cw] |= (lab[cy:cy + ch, cx:cx + cw] == best_c).astype(np.uint8)
-                cv2.line(mask, (int(e[0]), int(e[1])), best_q, 1, 1)
-                box = [min(box[0], cx, e[0]), min(box[1], cy, e[1]), max(box[2], cx + cw, e[0] + 1),
-                       max(box[3], cy + ch, e[1] + 1)]
-                merged.add(best_c)
-                grew = True
-        if not grew:
-            break
-    return mask, box, merged
+    grew = False
+    for e in ends:
+        x0, x1 = max(0, e[0] - radius), min(w, e[0] + radius + 1)
+        y0, y1 = max(0, e[1] - radius), min(h, e[1] + radius + 1)
+        win = lab[y0:y1, x0:x1]
+        best_c, best_s, best_q = -1, 0.0, None
+        for cnd in np.unique(win):
+            cnd = int(cnd)
+            if cnd == 0 or cnd in merged or stats[cnd, cv2.CC_STAT_AREA] < 6:
+                continue
+            cx, cy, cw, ch = stats[cnd, :4]
+            zc = z[cy:cy + ch, cx:cx + cw][lab[cy:cy + ch, cx:cx + cw] == cnd]
+            if zc.max() < p.z_high:
+                continue
+            if zc.sum() > best_s:
+                wy, wx = np.nonzero(win == cnd)
+                k = np.argmin((wx + x0 - e[0]) ** 2 + (wy + y0 - e[1]) ** 2)
+                best_c, best_s, best_q = cnd, float(zc.sum()), (int(wx[k] + x0), int(wy[k] + y0))
+        if best_c > 0:
+            cx, cy, cw, ch = stats[best_c, :4]
+            mask[cy:cy + ch, cx:cx + cw] |= (lab[cy:cy + ch, cx:cx + cw] == best_c).astype(np.uint8)
+            cv2.line(mask, e, best_q, 1, 1)
+            box[:] = [min(box[0], cx, e[0]), min(box[1], cy, e[1]), max(box[2], cx + cw, e[0] + 1),
+                      max(box[3], cy + ch, e[1] + 1)]
+            merged.add(best_c)
+            grew = True
+    return grew
 
 
 def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, score, timings) -> WireDetection:
@@ -499,24 +500,39 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     cen = np.where(ok & (np.abs(cen) < 3.0), cen, 0.0)
     path = path + cen[:, None] * nrm          # sub-pixel centreline
     width_s = _median_filter_1d(width, 15)
-    # catheter: still dark at a lateral offset beyond any guidewire's radius on both sides
+    # catheter: still dark at a lateral offset beyond the wire's radius, on both sides; the
+    # probe sits beyond the thinner end's half width (that end is wire if there is one)
+    n = len(path)
+    n_end = max(3, n // 5)
+    fwhm_thin = min(float(np.median(width[:n_end])), float(np.median(width[-n_end:])))
+    o_probe = float(np.clip(0.5 * fwhm_thin + 1.7, o_in, p.catheter_probe_max_mm / mm_per_px))
     off = (np.arange(prof.shape[1]) - prof.shape[1] // 2) * step
-    ring_l = (off >= -o_in - 0.75) & (off <= -o_in + 0.75)
-    ring_r = (off >= o_in - 0.75) & (off <= o_in + 0.75)
+    ring_l = (off >= -o_probe - 0.75) & (off <= -o_probe + 0.75)
+    ring_r = (off >= o_probe - 0.75) & (off <= o_probe + 0.75)
     dark = bgp - prof
     side = np.minimum(dark[:, ring_l].mean(1), dark[:, ring_r].mean(1))
-    ratio = _median_filter_1d(side / np.maximum(depth, 1e-9), 5)
-    # one change point (two-segment constant fit): catheter on the high side, wire on the other
-    k_split, lo_mean, hi_mean, cath_first = _change_point(ratio, 4)
-    n = len(path)
-    if k_split is not None and hi_mean > p.catheter_ratio and lo_mean < 0.75 * p.catheter_ratio \
-            and hi_mean - lo_mean > 0.5 * p.catheter_ratio:
-        flip = not cath_first                     # the catheter end is the base
-        k0 = k_split if cath_first else n - k_split
-        has_cath = True
-    elif float(np.median(ratio)) > p.catheter_ratio:
+    # a catheter end: its body is still dark at the probe (significantly, against the noise
+    # of the probe signal); both ends -> the wire never leaves the catheter
+    sig = 1.4826 * float(np.median(np.abs(np.diff(side)))) / np.sqrt(2.0) + 1e-9
+    m = max(3, min(n_end, 12))
+
+    def cath_end(sl):
+        sv, dv = side[sl], depth[sl]
+        return (sv.mean() / (sig / np.sqrt(len(sv))) > p.catheter_step_t
+                and sv.mean() > p.catheter_ratio * 0.5 * float(np.median(dv)))
+
+    c0, c1 = cath_end(slice(0, m)), cath_end(slice(n - m, n))
+    if c0 and c1:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
                              path, float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
+    if c0 or c1:
+        # the catheter tip: one change point (two-segment constant fit) of the darkness beside
+        # the path (the wire inside the catheter does not change it)
+        k_split, _, _, _ = _change_point(_median_filter_1d(side, 5), 3)
+        k_split = k_split if k_split is not None else n // 2
+        flip = c1                                 # the catheter end is the base
+        k0 = k_split if c0 else n - k_split
+        has_cath = True
     else:                                         # no catheter seen: all wire
         has_cath, k0 = False, 0
         flip = _base_is_last(path, w, h, prior_tip_px, 15.0 / mm_per_px)

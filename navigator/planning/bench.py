@@ -4,7 +4,10 @@ For each anatomy, `trials` seeded random start points in the descending aorta; f
 target one planner run per start point (planner seed = trial index) records the iteration
 at which the goal was first reached. A subset of the trials also runs on the linear-scan
 reference backend (same seeds: the same trees) to measure both per-iteration times in the
-same run. Writes planner_trials.csv, planner_success.png, planner_summary.json to `out`.
+same run, and each anatomy grows one goal-less tree for a fixed number of iterations on both
+backends (per-iteration time at a known tree growth, where the reference's linear scans over
+the tree and the faces show). Times are wall clock (the contract's time_s) and CPU time
+(robust to other load on the machine). Writes planner_trials.csv, planner_success.png, planner_summary.json to `out`.
 """
 
 from __future__ import annotations
@@ -23,19 +26,46 @@ import numpy as np
 PAPER = {"ms_per_iteration": 0.439, "iterations_to_100pct_worst": 52_000,
          "seconds_to_100pct_worst": 22.8, "physics_planner_ms_per_iteration": 10.7}
 CSV_FIELDS = ("anatomy", "target", "trial", "backend", "seed", "success", "iterations",
-              "time_s", "us_per_iteration", "tree_size", "path_nodes", "glide", "rebound",
+              "time_s", "cpu_s", "us_per_iteration", "tree_size", "path_nodes", "glide", "rebound",
               "launch", "start_x", "start_y", "start_z", "dir_x", "dir_y", "dir_z")
 
 _ANATOMIES: dict = {}
+WARNINGS: list[str] = []
 
 
 def _anatomy(spec: str, faces: int | None):
     key = (spec, faces)
     if key not in _ANATOMIES:
         from navigator.anatomy import load
+        from navigator.errors import InputError
 
-        _ANATOMIES[key] = load(spec, faces=faces)
+        try:
+            _ANATOMIES[key] = load(spec, faces=faces)
+        except InputError as err:
+            if spec not in ("classic", "bovine", "vertebral"):
+                raise
+            # a phantom that fails validation at this resolution (e.g. a few degenerate
+            # faces at 100k): benchmark the builder's mesh anyway and say so
+            from navigator.anatomy.phantoms import build_phantom
+
+            _ANATOMIES[key] = build_phantom(spec, faces=faces or 1000)
+            WARNINGS.append(f"{spec} at {faces} faces failed validation ({err}); "
+                            "benchmarked the phantom builder's mesh as is")
     return _ANATOMIES[key]
+
+
+def _catheter_for(spec: str, faces, target: str, catheter: str, theta_paper: float):
+    """(name, theta_deg) of the catheter used for one anatomy-target pair."""
+    if catheter == "paper":
+        return "paper", float(theta_paper)
+    from navigator.planning.inventory import choose_catheter, load_inventory, route_takeoffs
+
+    inv = load_inventory()
+    if catheter == "auto":
+        c, _ = choose_catheter(inv, route_takeoffs(_anatomy(spec, faces), target.upper()))
+    else:
+        c = inv.catheter(catheter)
+    return c.name, float(c.theta_deg)
 
 
 def start_points(spec: str, faces: int | None, trials: int, seed: int):
@@ -59,12 +89,35 @@ def run_chunk(spec: str, faces: int | None, target: str, trials: list[int], P: n
         c = p.primitive_counts
         rows.append({"anatomy": spec, "target": p.target, "trial": int(i), "backend": backend,
                      "seed": int(i), "success": int(p.success), "iterations": p.iterations,
-                     "time_s": p.time_s, "us_per_iteration": 1e6 * p.time_s / max(p.iterations, 1),
+                     "time_s": p.time_s, "cpu_s": p.stats["cpu_s"], "us_per_iteration": 1e6 * p.time_s / max(p.iterations, 1),
                      "tree_size": p.tree_size, "path_nodes": len(p.nodes),
                      "glide": c["glide"], "rebound": c["rebound"], "launch": c["launch"],
                      "start_x": P[k][0], "start_y": P[k][1], "start_z": P[k][2],
                      "dir_x": D[k][0], "dir_y": D[k][1], "dir_z": D[k][2]})
     return rows
+
+
+def fixed_budget(spec: str, faces: int | None, iterations: int, params_dict: dict,
+                 backend: str, seed: int = 0) -> dict:
+    """Grow a tree for exactly `iterations` iterations (no goal) from the default start:
+    per-iteration wall and CPU time of one backend at a known tree growth."""
+    from navigator.planning.planner import (PlannerParams, context, grow_tree,
+                                            root_direction)
+    from navigator.planning.start import default_start, start_node
+
+    an = _anatomy(spec, faces)
+    ctx = context(an)
+    S = ctx.S
+    params = replace(PlannerParams(**params_dict), max_iterations=int(iterations), seed=seed)
+    sp, sd = default_start(an, S)
+    q0, f0, n0 = start_node(S, sp, sd, backend=backend)
+    no_goal = np.zeros(an.n_faces, dtype=np.bool_)
+    _goal, avoid = ctx.masks_for(an, "LCCA", None)
+    v0 = root_direction(sd, n0, params.tau_bend_deg)
+    T, st, dt = grow_tree(S, no_goal, avoid, (q0, f0, n0, v0), params, backend)
+    return {"anatomy": spec, "backend": backend, "iterations": int(iterations),
+            "tree_size": T.n, "us_per_iteration": 1e6 * dt / max(iterations, 1),
+            "cpu_us_per_iteration": 1e6 * T.cpu_s / max(iterations, 1)}
 
 
 def wilson(k: np.ndarray, n: int, z: float = 1.959964) -> tuple[np.ndarray, np.ndarray]:
@@ -102,21 +155,25 @@ def summarise(rows: list[dict], anatomies, targets, iterations: int) -> dict:
             all_ok = len(ok) == n
             it_f = sum(r["iterations"] for r in fast)
             us_fast = 1e6 * sum(r["time_s"] for r in fast) / max(it_f, 1)
+            cpu_fast = 1e6 * sum(r["cpu_s"] for r in fast) / max(it_f, 1)
             entry = {"trials": n, "success_rate": len(ok) / n,
                      "iterations_to_100pct": max(r["iterations"] for r in ok) if all_ok else None,
                      "seconds_to_100pct": max(r["time_s"] for r in ok) if all_ok else None,
                      "median_iterations": float(np.median([r["iterations"] for r in ok])) if ok else None,
-                     "mean_us_per_iteration_fast": us_fast}
+                     "mean_us_per_iteration_fast": us_fast,
+                     "mean_cpu_us_per_iteration_fast": cpu_fast}
             if ref:
                 same = {r["trial"] for r in ref}
                 fs = [r for r in fast if r["trial"] in same]
                 us_ref = 1e6 * sum(r["time_s"] for r in ref) / max(sum(r["iterations"] for r in ref), 1)
                 us_fs = 1e6 * sum(r["time_s"] for r in fs) / max(sum(r["iterations"] for r in fs), 1)
+                cpu_ref = 1e6 * sum(r["cpu_s"] for r in ref) / max(sum(r["iterations"] for r in ref), 1)
                 identical = all(
                     any(f["trial"] == r["trial"] and f["iterations"] == r["iterations"]
                         and f["success"] == r["success"] for f in fs) for r in ref)
                 entry.update({"reference_trials": len(ref),
                               "mean_us_per_iteration_reference": us_ref,
+                              "mean_cpu_us_per_iteration_reference": cpu_ref,
                               "mean_us_per_iteration_fast_same_trials": us_fs,
                               "speedup_reference_over_fast": us_ref / us_fs if us_fs > 0 else None,
                               "reference_same_result": identical})
@@ -166,12 +223,17 @@ def run_bench(trials: int = 100, iterations: int = 60_000,
               anatomies=("classic", "bovine", "vertebral"), targets=("lcca", "rcca"),
               jobs: int | None = None, faces: int | None = None, out: Path = Path("/tmp/navigator_bench_planner"),
               reference_trials: int | None = None, seed: int = 0, params=None,
-              progress: bool = True) -> dict:
-    """Run the benchmark; returns the JSON summary (also written with CSV and PNG to out)."""
+              progress: bool = True, fixed_iterations: int = 10_000,
+              catheter: str = "paper") -> dict:
+    """Run the benchmark; returns the JSON summary (also written with CSV and PNG to out).
+
+    catheter: "paper" (params.theta_deg, 30 degrees as in the paper), "auto" (per anatomy
+    and target, the inventory catheter the failure bound picks) or an inventory name.
+    """
     from navigator.planning.planner import PlannerParams
 
     params = replace(params or PlannerParams(), max_iterations=int(iterations))
-    pdict = asdict(params)
+    base_pdict = asdict(params)
     jobs = jobs or max(1, os.cpu_count() or 1)
     if reference_trials is None:
         reference_trials = max(1, min(trials, math.ceil(trials / 20)))
@@ -181,9 +243,13 @@ def run_bench(trials: int = 100, iterations: int = 60_000,
     starts = {a: start_points(a, faces, trials, seed) for a in anatomies}
     tasks = []
     chunk = max(1, math.ceil(trials / (4 * jobs)))
+    tools = {}
     for a in anatomies:
         P, D = starts[a]
         for t in targets:
+            name, theta = _catheter_for(a, faces, t, catheter, params.theta_deg)
+            tools[f"{a}/{t.upper()}"] = {"catheter": name, "theta_deg": theta}
+            pdict = asdict(replace(params, theta_deg=theta))
             for j in range(0, trials, chunk):
                 ids = list(range(j, min(trials, j + chunk)))
                 tasks.append((a, faces, t, ids, P[ids], D[ids], pdict, "fast"))
@@ -217,6 +283,19 @@ def run_bench(trials: int = 100, iterations: int = 60_000,
         if bar:
             bar.stop()
     rows.sort(key=lambda r: (r["anatomy"], r["target"], r["backend"], r["trial"]))
+    fixed = {}
+    if fixed_iterations > 0:
+        for a in anatomies:
+            f = fixed_budget(a, faces, fixed_iterations, base_pdict, "fast", seed)
+            r = fixed_budget(a, faces, fixed_iterations, base_pdict, "reference", seed)
+            fixed[a] = {"iterations": fixed_iterations, "tree_size": f["tree_size"],
+                        "same_tree": f["tree_size"] == r["tree_size"],
+                        "us_per_iteration_fast": f["us_per_iteration"],
+                        "us_per_iteration_reference": r["us_per_iteration"],
+                        "cpu_us_per_iteration_fast": f["cpu_us_per_iteration"],
+                        "cpu_us_per_iteration_reference": r["cpu_us_per_iteration"],
+                        "speedup_reference_over_fast": (r["us_per_iteration"]
+                                                        / max(f["us_per_iteration"], 1e-9))}
     with open(out / "planner_trials.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         w.writeheader()
@@ -224,9 +303,11 @@ def run_bench(trials: int = 100, iterations: int = 60_000,
     png = plot(rows, list(anatomies), list(targets), iterations, out / "planner_success.png")
     summary = {"trials": trials, "iterations": iterations, "jobs": jobs, "faces": faces,
                "faces_actual": {a: _anatomy(a, faces).n_faces for a in anatomies},
-               "reference_trials": reference_trials, "params": pdict,
+               "reference_trials": reference_trials, "params": base_pdict,
                "wall_time_s": time.perf_counter() - t_start, "paper": PAPER,
+               "catheter": catheter, "tools": tools, "warnings": sorted(set(WARNINGS)),
                "pairs": summarise(rows, anatomies, targets, iterations),
+               "fixed_budget": fixed,
                "files": {"csv": str(out / "planner_trials.csv"), "png": str(png),
                          "json": str(out / "planner_summary.json")}}
     pairs = summary["pairs"].values()
@@ -241,6 +322,8 @@ def run_bench(trials: int = 100, iterations: int = 60_000,
         "worst_seconds_to_100pct": max(worst_s) if all(s is not None for s in worst_s) else None,
         "worst_iterations_to_100pct": max(worst_it) if all(s is not None for s in worst_it) else None,
         "mean_us_per_iteration_fast": float(np.mean(fast)) if fast else None,
+        "mean_cpu_us_per_iteration_fast": (float(np.mean([p["mean_cpu_us_per_iteration_fast"]
+                                                          for p in pairs])) if fast else None),
         "mean_us_per_iteration_reference": float(np.mean(ref)) if ref else None,
         "speedup_reference_over_fast": (float(np.mean(ref)) / float(np.mean(fs))
                                         if ref and fs else None),

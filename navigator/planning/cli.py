@@ -13,10 +13,11 @@ import typer
 from navigator.errors import InputError
 
 
-def _load(spec: str, faces: Optional[int]):
+def _load(spec: str, faces: Optional[int], annotations: Optional[Path] = None):
     from navigator.anatomy import load
 
-    return load(spec, faces=faces)
+    return load(spec, annotations=None if annotations is None else str(annotations),
+                faces=faces)
 
 
 def _pick_catheter(anatomy, target: str, name: Optional[str], inventory: Optional[Path]):
@@ -41,6 +42,8 @@ def plan_cmd(
     rrd: Optional[Path] = typer.Option(None, "--rrd", help="write a rerun recording here"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
     faces: Optional[int] = typer.Option(None, "--faces", help="phantom resolution (faces)"),
+    annotations: Optional[Path] = typer.Option(None, "--annotations",
+                                               help="landmarks .mrk.json for a mesh path"),
     inventory: Optional[Path] = typer.Option(None, "--inventory", help="tool inventory TOML"),
     delta_mm: float = typer.Option(3.0, "--delta", help="glide step, mm"),
     tau_bend_deg: float = typer.Option(60.0, "--tau-bend", help="largest turn per step, deg"),
@@ -50,7 +53,7 @@ def plan_cmd(
     """Plan a contact-aware path from the descending aorta to a carotid target."""
     from navigator.planning.planner import PlannerParams, context, plan
 
-    an = _load(anatomy, faces)
+    an = _load(anatomy, faces, annotations)
     cat, _checks = _pick_catheter(an, target, catheter, inventory)
     params = PlannerParams(delta_mm=delta_mm, tau_bend_deg=tau_bend_deg, theta_deg=cat.theta_deg,
                            max_iterations=max_iterations, seed=seed, kappa=kappa).validate()
@@ -88,6 +91,8 @@ def tools_check_cmd(
     target: str = typer.Option(..., "--target", "-t", help="lcca or rcca"),
     inventory: Optional[Path] = typer.Option(None, "--inventory", help="tool inventory TOML"),
     faces: Optional[int] = typer.Option(None, "--faces", help="phantom resolution (faces)"),
+    annotations: Optional[Path] = typer.Option(None, "--annotations",
+                                               help="landmarks .mrk.json for a mesh path"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """Predict catheter launch failures R < L sin|alpha - theta| on the route to a target."""
@@ -97,7 +102,7 @@ def tools_check_cmd(
     tgt = canonical_label(target)
     if tgt not in TARGETS:
         raise InputError(f"--target {target!r}: use lcca or rcca")
-    an = _load(anatomy, faces)
+    an = _load(anatomy, faces, annotations)
     inv = load_inventory(inventory)
     takeoffs = route_takeoffs(an, tgt)
     if not takeoffs:
@@ -144,6 +149,10 @@ def bench_planner_cmd(
     out: Path = typer.Option(Path("/tmp/navigator_bench_planner"), "--out", help="output folder"),
     reference_trials: Optional[int] = typer.Option(None, "--reference-trials",
                                                    help="trials also run on the reference backend"),
+    catheter: str = typer.Option("paper", "--catheter",
+                                 help="paper (30 deg), auto (failure-bound choice) or a name"),
+    fixed_iterations: int = typer.Option(10_000, "--fixed-iterations",
+                                         help="goal-less run per anatomy on both backends"),
     as_json: bool = typer.Option(False, "--json", help="print the JSON summary"),
 ) -> None:
     """Success rate vs iterations over random starts (paper, section V-A), fast vs reference."""
@@ -157,7 +166,8 @@ def bench_planner_cmd(
     if trials < 1 or iterations < 1:
         raise InputError("--trials and --iterations must be >= 1")
     s = run_bench(trials, iterations, an, tg, jobs, faces, out, reference_trials,
-                  progress=sys.stderr.isatty() and not as_json)
+                  progress=sys.stderr.isatty() and not as_json,
+                  fixed_iterations=fixed_iterations, catheter=catheter)
     if as_json:
         typer.echo(json.dumps(s, default=float))
         return
@@ -168,20 +178,35 @@ def bench_planner_cmd(
     tab = Table(title=f"planner: {trials} trials x {iterations} iterations "
                       f"(paper: {PAPER['ms_per_iteration']} ms/iteration, 100% within "
                       f"{PAPER['iterations_to_100pct_worst']} it / {PAPER['seconds_to_100pct_worst']} s)")
-    for col in ("anatomy/target", "success", "it to 100%", "s to 100%", "median it",
-                "us/it fast", "us/it ref", "ref/fast"):
+    for col in ("anatomy/target", "catheter", "success", "it to 100%", "s to 100%", "median it",
+                "us/it fast", "cpu us/it fast", "us/it ref", "ref/fast"):
         tab.add_column(col)
 
     def f(v, fmt):
         return "-" if v is None else format(v, fmt)
 
     for k, p in s["pairs"].items():
-        tab.add_row(k, f"{100 * p['success_rate']:.0f}%", f(p["iterations_to_100pct"], "d"),
+        tool = s["tools"].get(k, {})
+        tab.add_row(k, f"{tool.get('catheter')} ({tool.get('theta_deg', 0):g})",
+                    f"{100 * p['success_rate']:.0f}%", f(p["iterations_to_100pct"], "d"),
                     f(p["seconds_to_100pct"], ".3f"), f(p["median_iterations"], ".0f"),
                     f(p["mean_us_per_iteration_fast"], ".2f"),
+                    f(p["mean_cpu_us_per_iteration_fast"], ".2f"),
                     f(p.get("mean_us_per_iteration_reference"), ".1f"),
                     f(p.get("speedup_reference_over_fast"), ".1f"))
     con.print(tab)
+    if s["fixed_budget"]:
+        fb = Table(title="fixed budget, no goal: per-iteration time, same tree on both backends")
+        for col in ("anatomy", "iterations", "tree", "us/it fast", "us/it ref", "ref/fast",
+                    "cpu us/it fast", "cpu us/it ref"):
+            fb.add_column(col)
+        for a, v in s["fixed_budget"].items():
+            fb.add_row(a, str(v["iterations"]), str(v["tree_size"]),
+                       f"{v['us_per_iteration_fast']:.2f}", f"{v['us_per_iteration_reference']:.1f}",
+                       f"{v['speedup_reference_over_fast']:.1f}",
+                       f"{v['cpu_us_per_iteration_fast']:.2f}",
+                       f"{v['cpu_us_per_iteration_reference']:.1f}")
+        con.print(fb)
     o = s["overall"]
     con.print(f"all pairs at 100%: {o['all_pairs_100pct']}; worst time to 100%: "
               f"{f(o['worst_seconds_to_100pct'], '.3f')} s (paper {PAPER['seconds_to_100pct_worst']} s); "

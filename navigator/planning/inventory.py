@@ -138,15 +138,26 @@ def _axis_at(anatomy, point: np.ndarray, radius: float, away_from: np.ndarray) -
     return ax / np.linalg.norm(ax)
 
 
+def _polyline_direction(P: np.ndarray, from_start: bool, length_mm: float = 20.0) -> np.ndarray:
+    """Unit direction of the first (or last) ~length_mm of a polyline, along its order."""
+    Q = P if from_start else P[::-1]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(Q, axis=0), axis=1))])
+    k = int(np.searchsorted(s, length_mm))
+    k = min(max(k, 1), len(Q) - 1)
+    d = Q[k] - Q[0] if from_start else Q[0] - Q[k]
+    return d / np.linalg.norm(d)
+
+
 def takeoffs_from_landmarks(anatomy, target: str) -> list[Takeoff]:
     """Estimate alpha and R of each branch on the way to `target` from the landmarks.
 
-    R: local vessel radius at the branch label's first point. Branch axis: the label's
-    polyline direction (first -> last) when it has several points, else the axis of the
-    wall around the point (`start.vessel_axis`), oriented away from the arch. Parent direction: the catheter's
-    direction of travel in the parent at the ostium: across the arch for a branch of the
-    aorta (descending_aorta -> ascending_aorta landmarks, else +z), the parent branch's
-    axis for a sub-branch (BCA for RCCA). alpha is the angle between the two, in [0, 180].
+    R: local vessel radius at the branch label's first point. Branch axis: the direction of
+    the first ~20 mm of the label's polyline when it has several points (ordered from the
+    ostium), else the axis of the wall around the point (`start.vessel_axis`), oriented
+    away from the arch. Parent direction: the catheter's direction of travel in the parent
+    at the ostium: across the arch for a branch of the
+    aorta (descending_aorta -> ascending_aorta landmarks, else +z), the direction of the
+    last ~20 mm of the parent branch's polyline for a sub-branch (BCA for RCCA). alpha is the angle between the two, in [0, 180].
     """
     from navigator.anatomy.regions import ON_THE_WAY, local_radius
 
@@ -155,19 +166,18 @@ def takeoffs_from_landmarks(anatomy, target: str) -> list[Takeoff]:
     arch_pts = [marks[k][0] for k in ("ascending_aorta", "descending_aorta") if k in marks]
     arch_c = np.mean(arch_pts, axis=0) if arch_pts else anatomy.vertices.mean(axis=0)
     out: list[Takeoff] = []
-    prev_axis = None
+    prev_end_axis = None
     for b in route:
         if b not in marks:
             continue
         P = marks[b]
         R = float(local_radius(anatomy, P[0]))
         if len(P) >= 2:
-            axis = P[-1] - P[0]
-            axis = axis / np.linalg.norm(axis)
+            axis = _polyline_direction(P, from_start=True)
         else:
             axis = _axis_at(anatomy, P[0], R, arch_c)
-        if prev_axis is not None:
-            parent = prev_axis
+        if prev_end_axis is not None:
+            parent = prev_end_axis
         elif "ascending_aorta" in marks and "descending_aorta" in marks:
             parent = marks["ascending_aorta"][0] - marks["descending_aorta"][0]
             parent = parent / np.linalg.norm(parent)
@@ -175,7 +185,7 @@ def takeoffs_from_landmarks(anatomy, target: str) -> list[Takeoff]:
             parent = np.array([0.0, 0.0, 1.0])
         alpha = math.degrees(math.acos(float(np.clip(np.dot(axis, parent), -1, 1))))
         out.append(Takeoff(b, alpha, R, "landmarks"))
-        prev_axis = axis
+        prev_end_axis = _polyline_direction(P, from_start=False) if len(P) >= 2 else axis
     return out
 
 

@@ -79,6 +79,7 @@ class PlannerTree:
     n: int
     key: tuple
     rng_calls: int = 0
+    cpu_s: float = 0.0  # CPU time of the last grow call (wall time is Plan.time_s)
 
     @property
     def points(self) -> np.ndarray:
@@ -192,26 +193,32 @@ def grow_tree(S, goal, avoid, root, params: PlannerParams, backend: str = "fast"
         _WARM.add(backend)
     # a continued tree draws a different stream: seed + (number of continuations) * 1e6
     seed = int(params.seed) + 1_000_003 * T.rng_calls
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     st = rrt.grow(*args, N_more, seed, T.pts, T.nrm, T.face, T.parent, T.prim, T.vdir,
                   T.tip, T.n, kd_lo, kd_hi)
     dt = time.perf_counter() - t0
+    T.cpu_s = time.process_time() - c0
     T.n = int(st[rrt.ST_NODES])
     return T, st, dt
 
 
-def root_direction(axis: np.ndarray, n_init: np.ndarray) -> np.ndarray:
-    """The root's previous-segment direction for the bend check (unit).
+def root_direction(axis: np.ndarray, n_init: np.ndarray, tau_bend_deg: float) -> np.ndarray:
+    """The root's previous-segment direction for the bend check (unit, or zeros: free).
 
-    The insertion axis projected on the tangent plane at the first contact: stopped by the
-    wall, the wire is deflected along it. (The raw axis would reject every step from a
-    contact hit within tau_bend of head-on: no tangent direction is within tau_bend of it.)
-    Falls back to the axis when the hit is exactly head-on.
+    The wire meets the wall at the start contact at an angle beta between its axis and the
+    tangent plane. beta < tau_bend: it is deflected along the wall, so the direction is the
+    axis projected on the tangent plane (the raw axis would reject every tangent step when
+    beta > tau_bend). beta >= tau_bend: the wall stops it more steeply than the tool bends,
+    the wire buckles against the wall and the direction its pre-bent tip takes is set by the
+    rotation: no constraint at the root (zeros).
     """
     a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    beta = math.degrees(math.asin(min(1.0, abs(float(np.dot(a, n_init))))))
+    if beta >= tau_bend_deg:
+        return np.zeros(3)
     t = a - np.dot(a, n_init) * n_init
-    nt = float(np.linalg.norm(t))
-    return t / nt if nt > 1e-9 else a / np.linalg.norm(a)
+    return t / float(np.linalg.norm(t))
 
 
 def plan(anatomy, target: str, start_point=None, start_direction=None,
@@ -224,7 +231,7 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
     the first wall contact along that axis; a tip within `snap_mm` of the wall is already in
     contact and snaps to the closest wall point (replanning from an observed tip).
     None: the anatomy's 'start' landmark, else the descending aorta landmark, along the
-    vessel axis towards the arch. Deterministic for params.seed. `catheter` only labels the
+    vessel axis towards the arch (`start.default_start`). Deterministic for params.seed. `catheter` only labels the
     plan (theta comes from params). Returns a Plan; success False with `reason` when no
     path was found within params.max_iterations.
     """
@@ -238,7 +245,7 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
     S = ctx.S
     goal, avoid = ctx.masks_for(anatomy, tgt, params.goal_radius_mm)
     if start_point is None:
-        sp, sd = default_start(anatomy)
+        sp, sd = default_start(anatomy, S)
         if start_direction is not None:
             sd = np.asarray(start_direction, dtype=np.float64)
     else:
@@ -249,7 +256,7 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
             sd = np.asarray(start_direction, dtype=np.float64)
     sd = sd / np.linalg.norm(sd)
     q0, f0, n0 = start_node(S, sp, sd, backend=backend, snap_mm=snap_mm)
-    v0 = root_direction(sd, n0)
+    v0 = root_direction(sd, n0, params.tau_bend_deg)
     p_key = asdict(replace(params, max_iterations=0, seed=0))
     key = (id(anatomy), tgt, tuple(np.round(q0, 9)), tuple(np.round(sd, 9)),
            tuple(sorted(p_key.items())), backend)
@@ -285,7 +292,8 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
              "no_hit": int(st[rrt.ST_NO_HIT]), "avoid_rejects": int(st[rrt.ST_AVOID]),
              "degenerate": int(st[rrt.ST_DEGENERATE]),
              "tree_reused": bool(reused),
-             "us_per_iteration": 1e6 * dt / max(int(st[rrt.ST_ITER]), 1)}
+             "us_per_iteration": 1e6 * dt / max(int(st[rrt.ST_ITER]), 1),
+             "cpu_s": T.cpu_s}
     return Plan(anatomy=anatomy.name or str(anatomy.source), target=tgt, success=success,
                 iterations=int(st[rrt.ST_ITER]), time_s=dt, tree_size=T.n, catheter=catheter,
                 theta_deg=float(params.theta_deg), nodes=nodes,

@@ -22,9 +22,11 @@ Decisions on the paper's loose ends (section III), each tested in tests/test_pla
   catheter it would bend the wire back by 150 degrees, which a 30 degree tip cannot do.
 - Bend check (eq. 3 / Algorithm 1 disagree on <= / >=): tau_bend is the largest allowed
   turning angle between the previous segment direction and u_steer, i.e. accept when
-  u_steer . v_prev >= cos(tau_bend); at the root v_prev is the insertion axis projected on
-  the tangent plane at the first contact (`planner.root_direction`: the wire stopped by the
-  wall is deflected along it; the raw axis made head-on contacts a dead end).
+  u_steer . v_prev >= cos(tau_bend). At the root v_prev is the insertion axis projected on
+  the tangent plane at the first contact (the wire is deflected along the wall; the raw
+  axis made every contact steeper than tau_bend a dead end), and no constraint at all when
+  the axis meets the wall steeper than tau_bend (the wire buckles; its pre-bent tip,
+  rotated, picks the direction): `planner.root_direction`, v_prev = 0 means unconstrained.
 """
 
 from __future__ import annotations

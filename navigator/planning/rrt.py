@@ -33,12 +33,12 @@ from navigator.geometry import reference as _ref
 from navigator.planning.primitives import (
     GLIDE, LAUNCH, REBOUND, START, bend_ok, concavity, dot3, glide_target, is_glide,
     launch_lambda, norm3, steer_vector, unit3,
-)
+)  # START, REBOUND, dot3 re-exported for callers
 
 # indices of the int64 statistics vector returned by `grow`
 ST_NODES, ST_GOAL, ST_ITER, ST_GLIDE, ST_REBOUND, ST_LAUNCH = 0, 1, 2, 3, 4, 5
-ST_BEND_REJECT, ST_NO_HIT, ST_AVOID, ST_DEGENERATE, ST_OPEN_EDGE = 6, 7, 8, 9, 10
-N_STATS = 11
+ST_BEND_REJECT, ST_NO_HIT, ST_AVOID, ST_DEGENERATE = 6, 7, 8, 9
+N_STATS = 10
 
 
 # ----------------------------------------------------------------------------- backend
@@ -236,7 +236,7 @@ def extend(S, use_ref, q_near, n_near, f_near, v_prev, q_sample, delta, cos_tau,
     u = steer_vector(q_near, n_near, q_sample)  # eq. 2
     if norm3(u) == 0.0:
         return EXT_DEGENERATE, q_new, -1, q_tip, u, 0.0
-    if not bend_ok(u, v_prev, cos_tau):  # eq. 3
+    if norm3(v_prev) > 0.0 and not bend_ok(u, v_prev, cos_tau):  # eq. 3 (zero: no constraint)
         return EXT_BEND, q_new, -1, q_tip, u, 0.0
     adj, _k = _adjacent(S, f_near, q_near, u, use_ref)
     if adj < 0:  # open edge: nothing to glide on

@@ -101,8 +101,14 @@ def access_axis(anatomy, centre: np.ndarray, radius_mm: float) -> np.ndarray:
     return axis / np.linalg.norm(axis)
 
 
-def default_start(anatomy) -> tuple[np.ndarray, np.ndarray]:
-    """(start point, direction): the 'start' landmark if any, else the descending aorta's."""
+def default_start(anatomy, S=None) -> tuple[np.ndarray, np.ndarray]:
+    """(start point, direction): the 'start' landmark if any, else the descending aorta's,
+    along the vessel axis towards the arch.
+
+    When that axis first touches the wall inside a branch band (the wire would start in a
+    branch, e.g. straight up into the LSA), the axis is tilted by 2.5, 5, ... 20 degrees in
+    12 directions and the smallest tilt whose contact is on the aorta is used.
+    """
     from navigator.anatomy.regions import local_radius
 
     pts = anatomy.landmarks.get("start")
@@ -110,7 +116,24 @@ def default_start(anatomy) -> tuple[np.ndarray, np.ndarray]:
         pts = _landmark_centre(anatomy)
     p = np.asarray(pts[0], dtype=np.float64)
     r = float(local_radius(anatomy, p))
-    return p, access_axis(anatomy, p, r)
+    axis = access_axis(anatomy, p, r)
+    if S is None:
+        return p, axis
+    geo = _geometry("fast")
+    in_branch = branch_face_mask(anatomy)
+    f = geo.ray_first_hit(S, p, axis, math.inf, -1)[1]
+    if f >= 0 and not in_branch[f]:
+        return p, axis
+    e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    for tilt in np.radians(np.arange(2.5, 20.1, 2.5)):
+        for ph in np.radians(np.arange(0, 360, 30)):
+            d = math.cos(tilt) * axis + math.sin(tilt) * (math.cos(ph) * e1 + math.sin(ph) * e2)
+            f = geo.ray_first_hit(S, p, d, math.inf, -1)[1]
+            if f >= 0 and not in_branch[f]:
+                return p, d
+    return p, axis
 
 
 def branch_face_mask(anatomy) -> np.ndarray:

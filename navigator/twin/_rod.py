@@ -26,10 +26,9 @@ from numba import njit
 
 from navigator.geometry.fast import closest_point
 
-DEBUG = False
-ACCEL = False
 N_FIX = 2  # clamp nodes on the entry line
 KP = 4  # contact planes per node
+FIXED_LIM = True
 BW = 8  # half bandwidth in scalar dofs: bending couples nodes i-2..i+2
 
 
@@ -197,7 +196,7 @@ def _planes(S, x, f0, r, reach, pg, pn):
 
 @njit(cache=True)
 def _energy(X, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
-            active, npl, pg, pn, x0, A, anchored, mu, kc, delta):
+            active, npl, pg, pn, x0, A, anchored, lim, mu, kc, delta):
     """E (N*mm) of the module docstring, contacts on the given linearised planes."""
     n = X.shape[0]
     c0, _ = natural_shape(X, u0, h, wg, kap_g, phi_g, wc, kap_c, phi_c)
@@ -233,18 +232,77 @@ def _energy(X, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
             t2 = 0.0
             for a in range(3):
                 t2 += (X[i, a] - A[i, a] - dn * pn[i, 0, a]) ** 2
-            e += 0.5 * kc * t2
+            lt = math.sqrt(t2)
+            e += 0.5 * kc * t2 if lt <= lim[i] else kc * lim[i] * (lt - 0.5 * lim[i])
     return e
 
 
 @njit(cache=True)
+def _normal_force(X, i, npl, pg, pn, x0, kc, delta):
+    """N of the wall penalty on node i at X (its planes linearised at x0)."""
+    fn = 0.0
+    for k in range(npl[i]):
+        gk = pg[i, k]
+        for a in range(3):
+            gk += pn[i, k, a] * (X[i, a] - x0[i, a])
+        fn += _penalty(gk, kc, delta)[0]
+    return fn
+
+
+@njit(cache=True)
+def _friction_limits(X, A, anchored, active, npl, pg, pn, x0, nf, mu, kc, delta, fnode,
+                     lim, use_prev):
+    """Per node: the slip distance lim = mu N / kc of the friction potential (mm).
+
+    Friction is the incremental potential of Coulomb's law, a Huber function of the
+    tangential move from the anchor a: kc/2 |P(x - a)|^2 while sticking (|.| <= lim), and
+    mu N (|P(x - a)| - lim/2) while sliding, so a sliding node feels a constant force
+    mu N against its motion and no stiffness along it. N is the current normal force or,
+    with use_prev, the last equilibrium's (fnode), so that a start guess pushed into the
+    wall does not inflate friction. A node coming into contact is anchored where it is."""
+    for i in range(nf):
+        if not active[i]:
+            anchored[i] = False
+            lim[i] = 0.0
+            continue
+        fn = fnode[i] if use_prev else _normal_force(X, i, npl, pg, pn, x0, kc, delta)
+        lim[i] = mu * fn / kc
+        if not anchored[i]:
+            A[i] = X[i]
+            anchored[i] = True
+
+
+@njit(cache=True)
+def _return_map(X, A, anchored, active, npl, pg, pn, x0, nf, kc, delta, fnode, lim):
+    """After equilibrium: pull each anchor to within the slip distance of its node, so the
+    next solve starts with the elastic stick offset only; store the normal forces."""
+    for i in range(nf):
+        if not (active[i] and anchored[i]):
+            anchored[i] = False
+            fnode[i] = 0.0
+            continue
+        fnode[i] = _normal_force(X, i, npl, pg, pn, x0, kc, delta)
+        dn = 0.0
+        for a in range(3):
+            dn += (X[i, a] - A[i, a]) * pn[i, 0, a]
+        lt2 = 0.0
+        for a in range(3):
+            lt2 += (X[i, a] - A[i, a] - dn * pn[i, 0, a]) ** 2
+        lt = math.sqrt(lt2)
+        if lt > lim[i]:
+            for a in range(3):
+                A[i, a] = X[i, a] - (X[i, a] - A[i, a] - dn * pn[i, 0, a]) * (lim[i] / lt)
+
+
+@njit(cache=True)
 def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
-              A, anchored, mu, kc, delta, max_iter, tol, max_step):
+              A, anchored, fnode, mu, kc, delta, max_iter, tol, max_step):
     """Relax X (n,3) in place to equilibrium; returns (iterations, last max move mm, contacts).
 
     kb (n,) N/mm bending coefficient of the term centred at node i, ks (n,) N/mm axial
     coefficient of segment i (node i+1 -> i), rad (n,) mm contact radius, wgt (n,3) N
-    weight, A (n,3) friction anchors and anchored (n,) bool (updated in place).
+    weight, A (n,3) friction anchors, anchored (n,) bool and fnode (n,) N normal forces
+    (all three carried from one solve to the next, updated in place).
     """
     n = X.shape[0]
     nf = n - N_FIX
@@ -257,7 +315,11 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
     clear = np.full(n, -1.0)  # clearance bound from the last query (mm), < 0: query now
     moved = np.zeros(n)
     M = np.zeros((3, 3))
+    J = np.zeros((3, 3, 3))
+    r = np.zeros(3)
+    t = np.zeros(3)
     prev = np.zeros((n, 3))
+    lim = np.zeros(n)
     it = 0
     last = 0.0
     for it in range(1, max_iter + 1):
@@ -267,7 +329,7 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
             if clear[i] >= 0.0 and moved[i] < clear[i]:
                 active[i] = False
                 continue
-            q, f, dist = closest_point(S, X[i])
+            _, f, _ = closest_point(S, X[i])
             if f < 0:
                 active[i] = False
                 clear[i] = 1e9
@@ -279,6 +341,8 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
             active[i] = g[1] > 0 and g[0] > -delta - max_step
             clear[i] = -g[0] - delta - 0.05 * rad[i] if not active[i] else -1.0
             moved[i] = 0.0
+        _friction_limits(X, A, anchored, active, npl, pg, pn, x0, nf, mu, kc, delta, fnode,
+                         lim, FIXED_LIM or it == 1)
         H = np.zeros((nd, BW + 1))
         grad = np.zeros(nd)
         # bending: r = x_{i-1} - 2 x_i + x_{i+1} - c0_i(x); c0 stays normal to the local
@@ -287,14 +351,17 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
             k = kb[i]
             if k <= 0.0:
                 continue
-            r = X[i - 1] - 2.0 * X[i] + X[i + 1] - c0[i]
-            t = _unit(X[i - 1] - X[i + 1])
-            J = np.zeros((3, 3, 3))
             for a in range(3):
-                J[1, a, a] = -2.0
+                r[a] = X[i - 1, a] - 2.0 * X[i, a] + X[i + 1, a] - c0[i, a]
+                t[a] = X[i - 1, a] - X[i + 1, a]
+            ln = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+            for a in range(3):
+                t[a] /= ln
+            for a in range(3):
                 for b in range(3):
                     tc = t[a] * c0[i, b] / (2.0 * h)
                     J[0, a, b] = (1.0 if a == b else 0.0) + tc
+                    J[1, a, b] = -2.0 if a == b else 0.0
                     J[2, a, b] = (1.0 if a == b else 0.0) - tc
             for pp in range(3):
                 p = i - 1 + pp
@@ -317,12 +384,12 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
                             M[a, b] = k * acc
                     _add_block(H, p, q_, M)  # block (p, q_), q_ <= p
         # stretching of segment j (node j+1 -> node j)
-        for j in range(n - 1):
-            if j >= nf:
-                break
-            e = X[j] - X[j + 1]
-            l = math.sqrt(np.dot(e, e))
-            t = e / l
+        for j in range(min(nf, n - 1)):
+            for a in range(3):
+                t[a] = X[j, a] - X[j + 1, a]
+            l = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+            for a in range(3):
+                t[a] /= l
             k = ks[j]
             fl = k * (l - h)
             for a in range(3):
@@ -336,33 +403,45 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
             _add_block(H, j, j, M)
             if j + 1 < nf:
                 _add_block(H, j + 1, j + 1, M)
-                _add_block(H, j + 1, j, -M)
+                for a in range(3):
+                    for b in range(3):
+                        M[a, b] = -M[a, b]
+                _add_block(H, j + 1, j, M)
         # wall contact and friction
         for i in range(nf):
             for a in range(3):
                 grad[3 * i + a] -= wgt[i, a]
             if not active[i]:
                 continue
-            nv = pn[i, 0]
             for k in range(npl[i]):
-                nk = pn[i, k]
-                f1, f2 = _penalty(pg[i, k] + np.dot(nk, X[i] - x0[i]), kc, delta)
+                gk = pg[i, k]
+                for a in range(3):
+                    gk += pn[i, k, a] * (X[i, a] - x0[i, a])
+                f1, f2 = _penalty(gk, kc, delta)
                 if f2 <= 0.0:
                     continue
                 for a in range(3):
-                    grad[3 * i + a] += f1 * nk[a]
+                    grad[3 * i + a] += f1 * pn[i, k, a]
                 for a in range(3):
                     for b in range(3):
-                        M[a, b] = f2 * nk[a] * nk[b]
+                        M[a, b] = f2 * pn[i, k, a] * pn[i, k, b]
                 _add_block(H, i, i, M)
             if mu > 0.0 and anchored[i]:
-                dv = X[i] - A[i]
-                dt = dv - np.dot(dv, nv) * nv
+                dn = 0.0
                 for a in range(3):
-                    grad[3 * i + a] += kc * dt[a]
+                    dn += (X[i, a] - A[i, a]) * pn[i, 0, a]
+                for a in range(3):
+                    t[a] = X[i, a] - A[i, a] - dn * pn[i, 0, a]
+                lt = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+                slide = lt > lim[i]
+                f = lim[i] / lt if slide else 1.0  # sliding: constant force mu N along t
+                for a in range(3):
+                    grad[3 * i + a] += kc * f * t[a]
                 for a in range(3):
                     for b in range(3):
-                        M[a, b] = kc * ((1.0 if a == b else 0.0) - nv[a] * nv[b])
+                        M[a, b] = kc * f * ((1.0 if a == b else 0.0) - pn[i, 0, a] * pn[i, 0, b])
+                        if slide:
+                            M[a, b] -= kc * f * t[a] * t[b] / (lt * lt)
                 _add_block(H, i, i, M)
         for d in range(nd):  # Levenberg damping
             H[d, 0] += 1e-6 * H[d, 0] + 1e-9
@@ -374,7 +453,7 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
         scale = max_step / big if big > max_step else 1.0
         # backtracking on the energy with the contact planes of this iteration
         e0 = _energy(X, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
-                     active, npl, pg, pn, x0, A, anchored, mu, kc, delta)
+                     active, npl, pg, pn, x0, A, anchored, lim, mu, kc, delta)
         slope = 0.0
         for d in range(nd):
             slope += grad[d] * dx[d]
@@ -385,7 +464,7 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
                     Xt[i, a] = X[i, a] + scale * dx[3 * i + a]
             _inextensible(Xt, nf, h)
             et = _energy(Xt, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
-                         active, npl, pg, pn, x0, A, anchored, mu, kc, delta)
+                         active, npl, pg, pn, x0, A, anchored, lim, mu, kc, delta)
             if et <= e0 + 1e-4 * scale * slope or slope >= 0.0:
                 break
             scale *= 0.5
@@ -394,7 +473,7 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
         pmax = 0.0
         for i in range(nf):
             pmax = max(pmax, math.sqrt(np.dot(prev[i], prev[i])))
-        if ACCEL and it > 1 and scale == 1.0:
+        if it > 1 and scale == 1.0:
             Xm = Xt.copy()
             for beta in (8.0, 4.0, 2.0):
                 if beta * pmax > max_step:
@@ -404,13 +483,11 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
                         Xm[i, a] = Xt[i, a] + beta * prev[i, a]
                 _inextensible(Xm, nf, h)
                 em = _energy(Xm, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
-                             active, npl, pg, pn, x0, A, anchored, mu, kc, delta)
+                             active, npl, pg, pn, x0, A, anchored, lim, mu, kc, delta)
                 if em < et:
                     Xt[:, :] = Xm
                     et = em
                     break
-        if DEBUG:
-            print(it, e0, et, slope, scale, big)
         for i in range(nf):
             for a in range(3):
                 prev[i, a] = Xt[i, a] - X[i, a]
@@ -420,30 +497,12 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
                 d2 += (Xt[i, a] - X[i, a]) ** 2
                 X[i, a] = Xt[i, a]
             moved[i] += math.sqrt(d2)
-        # Coulomb return mapping of the anchors: |kc P (x - a)| <= mu kc g
-        for i in range(nf):
-            if not active[i]:
-                anchored[i] = False
-                continue
-            nv = pn[i, 0]
-            fn = 0.0
-            for k in range(npl[i]):
-                fn += _penalty(pg[i, k] + np.dot(pn[i, k], X[i] - x0[i]), kc, delta)[0]
-            if not anchored[i]:
-                A[i] = X[i]
-                anchored[i] = True
-                continue
-            dv = X[i] - A[i]
-            dt = dv - np.dot(dv, nv) * nv
-            lt = math.sqrt(np.dot(dt, dt))
-            lim = mu * fn / kc
-            if lt > lim:
-                A[i] = X[i] - dt * (lim / lt)
         last = 0.0
         for i in range(nf):
             last = max(last, math.sqrt(np.dot(prev[i], prev[i])))
         if last < tol:
             break
+    _return_map(X, A, anchored, active, npl, pg, pn, x0, nf, kc, delta, fnode, lim)
     nc = 0
     for i in range(nf):
         if active[i]:

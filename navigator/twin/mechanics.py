@@ -21,7 +21,7 @@ import numpy as np
 from navigator.errors import InputError
 from navigator.twin import _rod
 from navigator.twin._losses import InsertionTransmission, RotationTransmission
-from navigator.twin.params import TwinParams, ToolParams
+from navigator.twin.params import ToolParams, TwinParams
 
 AXES = ("guidewire_insertion_mm", "guidewire_rotation_deg",
         "catheter_insertion_mm", "catheter_rotation_deg")
@@ -97,6 +97,8 @@ class WireMechanics:
         self._s = np.zeros(0)  # their arc lengths from the entry (mm), descending
         self._A = np.zeros((0, 3))
         self._anch = np.zeros(0, dtype=bool)
+        self._fn = np.zeros(0)
+        self._lens = (0.0, 0.0)  # Lg, Lc of the current state (mm)
         self._last = (0, True, 0)
 
     # ---------------------------------------------------------------- public
@@ -121,10 +123,10 @@ class WireMechanics:
             self._rot["c"].update(cmd[3], fs_c, min(1.0, wrap_c / math.pi)),
         ])
         start = self._tip.copy()
-        n_sub = max(1, int(math.ceil(max(abs(target[0] - start[0]), abs(target[2] - start[2]))
-                                     / self.params.solver.substep_mm)),
-                    int(math.ceil(max(abs(target[1] - start[1]), abs(target[3] - start[3]))
-                                  / MAX_SUBSTEP_ROT_DEG)))
+        d_ins = max(abs(target[0] - start[0]), abs(target[2] - start[2]))
+        d_rot = max(abs(target[1] - start[1]), abs(target[3] - start[3]))
+        n_sub = max(1, math.ceil(d_ins / self.params.solver.substep_mm),
+                    math.ceil(d_rot / MAX_SUBSTEP_ROT_DEG))
         for k in range(1, n_sub + 1):
             self._solve(start + (target - start) * (k / n_sub))
         self._tip = target
@@ -168,6 +170,33 @@ class WireMechanics:
             X[keep] = self._X[k[keep]] + (b - a)
         return X
 
+    def _carry(self, s: np.ndarray, nf: int, X: np.ndarray, Lg: float, Lc: float):
+        """Friction state (anchors, anchored, normal force) at the new nodes `s`.
+
+        The wall touches the catheter wherever it is, else the guidewire. Each friction
+        anchor belongs to that tool's material point, which was `delta` (the tool's own
+        insertion change) further back on the previous shape: so the wire slides inside a
+        resting catheter freely, and a tool sliding along the wall meets kinetic friction.
+        """
+        n = len(s)
+        A, anch, fn = X.copy(), np.zeros(n, dtype=bool), np.zeros(n)
+        if len(self._s) < 2 or nf == 0:
+            return A, anch, fn
+        Lg0, Lc0 = self._lens
+        src = s[:nf] - np.where(s[:nf] <= Lc, Lc - Lc0, Lg - Lg0)
+        s_old = self._s[::-1]
+        ok = (src > 0.0) & (src <= s_old[-1])
+        if not ok.any():
+            return A, anch, fn
+        A_old, an_old, fn_old = self._A[::-1], self._anch[::-1], self._fn[::-1]
+        idx = np.clip(np.searchsorted(s_old, src[ok]), 1, len(s_old) - 1)
+        near = np.where(src[ok] - s_old[idx - 1] < s_old[idx] - src[ok], idx - 1, idx)
+        rows = np.nonzero(ok)[0]
+        A[rows] = np.stack([np.interp(src[ok], s_old, A_old[:, a]) for a in range(3)], 1)
+        anch[rows] = an_old[near]
+        fn[rows] = fn_old[near]
+        return A, anch, fn
+
     def _solve(self, tip: np.ndarray) -> None:
         p = self.params
         h = p.solver.segment_mm
@@ -175,19 +204,16 @@ class WireMechanics:
         L = max(Lg, Lc)
         if L <= 1e-9:
             self._X, self._s = np.zeros((0, 3)), np.zeros(0)
-            self._A, self._anch = np.zeros((0, 3)), np.zeros(0, dtype=bool)
+            self._A, self._anch, self._fn = np.zeros((0, 3)), np.zeros(0, dtype=bool), np.zeros(0)
             return
-        nf = int(math.ceil(L / h - 1e-9))
+        nf = math.ceil(L / h - 1e-9)
         n = nf + _rod.N_FIX
         s = L - h * np.arange(n)
         L_old = self._s[0] if len(self._s) else 0.0
         X = self._guess(s, L - L_old)
         X[nf:] = self.entry + s[nf:, None] * self.direction
         _rod._inextensible(X, nf, h)
-        if abs(L - L_old) > 1e-9 or len(self._A) != n:
-            A, anch = X.copy(), np.zeros(n, dtype=bool)
-        else:
-            A, anch = self._A.copy(), self._anch.copy()
+        A, anch, fn = self._carry(s, nf, X, Lg, Lc)
         g, c = p.guidewire, p.catheter
         on_g, on_c = s <= Lg + 1e-9, s <= Lc + 1e-9
         ei_g, kap_g = _tool_profile(g, Lg - s, h)
@@ -205,10 +231,11 @@ class WireMechanics:
                * h)[:, None] * np.asarray(p.gravity_direction)[None, :]
         it, last, nc = _rod.solve_rod(
             self.surface, X, kb, ks, h, rad, wgt, self.u0, wg, kap_g, phig, wc, kap_c, phic,
-            A, anch, p.losses.wall_friction, p.solver.contact_stiffness_n_per_mm,
+            A, anch, fn, p.losses.wall_friction, p.solver.contact_stiffness_n_per_mm,
             p.solver.contact_smoothing_mm,
             p.solver.max_iterations, p.solver.tolerance_mm, p.solver.max_step_mm)
-        self._X, self._s, self._A, self._anch = X, s, A, anch
+        self._X, self._s, self._A, self._anch, self._fn = X, s, A, anch, fn
+        self._lens = (Lg, Lc)
         self._last = (int(it), bool(last < p.solver.tolerance_mm), int(nc))
 
     def _wrap(self, tool: str) -> float:

@@ -1,0 +1,107 @@
+"""Guidewire segmentation on rendered frames: accuracy, catheter separation, no false alarms."""
+
+import numpy as np
+import pytest
+
+from navigator.imaging import scenes
+from navigator.imaging.carm import load_carm
+from navigator.imaging.render import FluoroRenderer
+from navigator.imaging.segment import segment_wire
+
+WIRE_014, WIRE_035, CATH_5F, CATH_6F = 0.1778, 0.4445, 0.8333, 1.0
+
+
+@pytest.fixture(scope="module")
+def classic():
+    from navigator.anatomy.phantoms import build_phantom
+
+    an = build_phantom("classic", 2000)
+    carm = load_carm().centred_on(scenes.view_points(an))
+    return an, carm, FluoroRenderer(an, carm)
+
+
+def _err_mm(det, truth, carm):
+    return float(np.linalg.norm(det.tip_px - truth.tip_px)) * carm.mm_per_px_at_isocentre
+
+
+@pytest.mark.parametrize("target,insertion,noise,roadmap,radii,check_catheter", [
+    ("LCCA", 300, "low", False, (WIRE_014, CATH_5F), True),
+    ("LCCA", 250, "medium", True, (WIRE_014, CATH_5F), True),
+    ("RCCA", 330, "high", False, (WIRE_035, CATH_6F), False),
+    ("RCCA", 280, "medium", True, (WIRE_035, CATH_6F), False),
+])
+def test_tip_is_found_within_half_a_millimetre_in_the_classic_arch(classic, target, insertion, noise, roadmap,
+                                                                    radii, check_catheter):
+    an, carm, rend = classic
+    path = scenes.phantom_wire_path("classic", target)
+    pose = scenes.tool_pose(path, insertion, gap_mm=25.0, roll_deg=40.0)
+    img, truth = rend.render(pose.guidewire, pose.catheter, *radii, roadmap=roadmap, noise=noise, seed=7)
+    assert truth.tip_visible
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert det.found, det.reason
+    assert _err_mm(det, truth, carm) < 0.5
+    # the wire is separated from the catheter: the base of the detected wire is the catheter tip
+    # (0.014" in 5 F; with a 0.035" wire the catheter tip is not always localised)
+    if check_catheter:
+        assert np.linalg.norm(det.catheter_tip_px - truth.catheter_tip_px) * carm.mm_per_px_at_isocentre < 3.0
+    # the centerline runs along the truth, base to tip
+    from navigator.imaging.bench import polyline_distance
+
+    assert polyline_distance(det.centerline_px, truth.centerline_px).mean() < 1.0
+    assert np.linalg.norm(det.centerline_px[-1] - det.tip_px) < 1e-9
+
+
+def test_wire_retracted_into_the_catheter_is_not_found(classic):
+    an, carm, rend = classic
+    path = scenes.phantom_wire_path("classic", "LCCA")
+    pose = scenes.tool_pose(path, 280, gap_mm=-5.0)
+    for noise, roadmap in (("low", False), ("medium", True)):
+        img, _ = rend.render(pose.guidewire, pose.catheter, WIRE_014, CATH_5F, roadmap=roadmap, noise=noise, seed=2)
+        det = segment_wire(img, carm.mm_per_px_at_isocentre)
+        assert not det.found and "catheter" in det.reason
+
+
+@pytest.mark.parametrize("noise,roadmap", [("low", False), ("high", False), ("medium", True), ("high", True)])
+def test_frames_without_tools_give_no_detection(classic, noise, roadmap):
+    an, carm, rend = classic
+    img, _ = rend.render(None, None, WIRE_014, CATH_5F, roadmap=roadmap, noise=noise, seed=11)
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert not det.found and det.reason
+    assert np.isnan(det.tip_px).all()
+
+
+def test_pure_noise_and_flat_images_give_no_detection():
+    rng = np.random.default_rng(0)
+    assert not segment_wire(rng.normal(120, 8, (300, 400)).clip(0, 255).astype(np.uint8)).found
+    assert not segment_wire(np.full((256, 256), 90, np.uint8)).found
+
+
+def test_colour_16bit_and_odd_sized_inputs_give_the_same_tip(classic):
+    import cv2
+
+    an, carm, rend = classic
+    path = scenes.phantom_wire_path("classic", "RCCA")
+    pose = scenes.tool_pose(path, 310, gap_mm=30.0)
+    img16, truth = rend.render(pose.guidewire, pose.catheter, WIRE_014, CATH_5F, noise="low", seed=1, bits=16)
+    mmpp = carm.mm_per_px_at_isocentre
+    d16 = segment_wire(img16, mmpp)
+    dcol = segment_wire(cv2.cvtColor((img16 >> 8).astype(np.uint8), cv2.COLOR_GRAY2BGR), mmpp)
+    assert d16.found and dcol.found
+    assert np.linalg.norm(d16.tip_px - dcol.tip_px) < 0.5
+    # a crop (odd size, tip not centred) keeps the tip where it is in crop coordinates
+    crop = img16[101:901, 57:1000]
+    dc = segment_wire(crop, mmpp)
+    assert dc.found and np.linalg.norm(dc.tip_px + [57, 101] - truth.tip_px) * mmpp < 0.5
+
+
+def test_prior_tip_picks_the_tip_end_when_no_catheter_is_visible():
+    # a straight wire across a plain field with both ends away from the border
+    carm = load_carm()
+    rend = FluoroRenderer(None, carm)
+    wire = scenes.resample(np.array([[-40.0, 0, -10], [40.0, 0, 10]]), 1.0)
+    img, truth = rend.render(wire, None, WIRE_035, CATH_5F, noise="low", seed=0)
+    for end in (0, -1):
+        prior = truth.centerline_px[end] + [2.0, -1.0]
+        det = segment_wire(img, carm.mm_per_px_at_isocentre, prior_tip_px=prior)
+        assert det.found
+        assert np.linalg.norm(det.tip_px - truth.centerline_px[end]) < 3.0
