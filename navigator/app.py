@@ -145,6 +145,13 @@ def observability(carm, min_exposed_mm: float = 8.0, margin_px: float = 10.0):
     return observable
 
 
+def node_radii(anatomy, points: np.ndarray) -> np.ndarray:
+    """(N,) mm: the local vessel radius at each plan node (on the wall)."""
+    from navigator.anatomy.regions import local_radius
+
+    return np.array([local_radius(anatomy, p) for p in np.asarray(points, float)])
+
+
 def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
     """Ground truth: the tip's nearest wall face is a goal face of the target."""
     from navigator.geometry import closest_points
@@ -345,7 +352,8 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               mm_per_px=float(carm.mm_per_px_at_isocentre),
                               at_goal=goal_checker(anatomy, cfg.target, registration, carm),
                               replan=replan if cfg.closed_loop else None, limits=limits,
-                              sink=sinks.event, observable=observability(carm))
+                              sink=sinks.event, observable=observability(carm),
+                              node_radius=lambda pts: node_radii(anatomy, pts))
         loop_ref.append(loop)
         say(f"executing {len(exec_plan['steps'])} steps "
             f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")

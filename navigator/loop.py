@@ -49,8 +49,13 @@ class LoopLimits:
     max_retries: int = 6           # retract-and-rotate attempts at one trouble spot
     retract_mm: float = 6.0        # how far behind the last good node a retry pulls back
     max_rotation_step_deg: float = 90.0  # larger rotations are sent as several moves
+    max_insertion_step_mm: float = 20.0  # and so are larger insertions
+    radius_fraction: float = 0.8   # sideways tolerance: this fraction of the vessel radius
+                                   # (the plan may hug one wall, the wire the opposite one)
     max_corrections: int = 200
     max_correction_mm: float = 10.0  # largest insertion change of one correction
+    correction_gain: float = 0.6   # fraction of the along-path lag corrected at once
+    corrections_per_step: int = 3  # then the loop moves on
     max_steps: int = 400           # commands sent, corrections included
 
     def __post_init__(self) -> None:
@@ -96,6 +101,7 @@ class LoopState:
     base: dict = field(default_factory=lambda: dict.fromkeys(AXES, 0.0))
     replans: int = 0
     corrections: int = 0
+    step_corrections: int = 0      # corrections at the current step
     commands: int = 0
     last_seen: float = 0.0         # monotonic time the tip was last found
     last_frame: float = 0.0        # monotonic time of the last frame
@@ -104,6 +110,7 @@ class LoopState:
     trouble_step: int = -1         # the step where the tip left the plan
     roll_offset_deg: float = 0.0   # added to the guidewire roll since the last retry
     last_axes: dict | None = None  # the last target sent
+    catheter_follows: bool = False # corrections move the catheter with the wire
 
 
 # roll offsets (deg) tried one after the other when the tip leaves the plan
@@ -147,27 +154,42 @@ def along_path_shortfall_mm(tip_mm: np.ndarray, points: np.ndarray, k: int) -> f
     return float(np.dot(points[k] - np.asarray(tip_mm, float), seg / norm))
 
 
+def _closest_on_polyline(p: np.ndarray, path: np.ndarray) -> tuple[float, float]:
+    """(distance, arc length of the closest point) of p to the polyline path (N, d)."""
+    if len(path) == 1:
+        return float(np.linalg.norm(p - path[0])), 0.0
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    seg = np.linalg.norm(ab, axis=1)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(seg ** 2, 1e-12), 0.0, 1.0)
+    d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
+    i = int(np.argmin(d))
+    return float(d[i]), float(seg[:i].sum() + t[i] * seg[i])
+
+
 def lateral_px(tip_px: np.ndarray, path_px: np.ndarray) -> float:
     """Distance (px) from the tip to the projected path polyline (N, 2)."""
-    p = np.asarray(tip_px, float)
-    if len(path_px) == 1:
-        return float(np.linalg.norm(p - path_px[0]))
-    a, b = path_px[:-1], path_px[1:]
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab),
-                                                               1e-12), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+    return _closest_on_polyline(np.asarray(tip_px, float), np.asarray(path_px, float))[0]
+
+
+def along_path_shortfall_px(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> float:
+    """How far (px) the tip's image lags behind node k along the projected path."""
+    path = np.asarray(path_px, float)
+    _d, s_tip = _closest_on_polyline(np.asarray(tip_px, float), path[:k + 3])
+    s_k = float(np.linalg.norm(np.diff(path[:k + 1], axis=0), axis=1).sum())
+    return s_k - s_tip
 
 
 def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            points: np.ndarray, k: int, mm_per_px: float, limits: LoopLimits,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
-           path_px: np.ndarray | None = None) -> Decision:
+           path_px: np.ndarray | None = None, radius_mm: float = 0.0) -> Decision:
     """The loop's decision after executing the step that should bring the tip to node k.
 
     A tip that is off only along the planned path (behind or ahead, within replan_mm of the
     projected path `path_px`) is corrected by insertion; one off to the side is retried
-    (retract and rotate) and then replanned."""
+    (retract and rotate) and then replanned. The sideways tolerance is replan_mm or
+    radius_fraction of the vessel radius at node k (`radius_mm`), whichever is larger."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
@@ -180,24 +202,33 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     if at_goal:
         return Decision("goal", k, "tip inside the goal region", stop=GOAL)
     dev = deviation_mm(obs.tip_px, expected_px, mm_per_px)
-    short = (along_path_shortfall_mm(obs.tip_mm, points, k)
-             if obs.tip_mm is not None else 0.0)
+    if path_px is not None:  # in the image: immune to the depth ambiguity of one view
+        short = along_path_shortfall_px(obs.tip_px, path_px, k) * mm_per_px
+    elif obs.tip_mm is not None:
+        short = along_path_shortfall_mm(obs.tip_mm, points, k)
+    else:
+        short = 0.0
     if dev > limits.max_deviation_mm:
         return Decision("hold", k, f"tip {dev:.2f} mm from the plan (limit "
                         f"{limits.max_deviation_mm} mm)", dev, short, stop=DEVIATION)
     side = dev if path_px is None else lateral_px(obs.tip_px, path_px[:k + 3]) * mm_per_px
-    if side > limits.replan_mm:
+    tol = max(limits.replan_mm, limits.radius_fraction * radius_mm)
+    if side > tol:
         if state.retries < limits.max_retries:
-            return Decision("retry", k, f"tip {dev:.2f} mm from the plan: retract and rotate "
+            return Decision("retry", k, f"tip {side:.2f} mm beside the plan (tolerance "
+                            f"{tol:.1f} mm): retract and rotate "
                             f"(attempt {state.retries + 1} of {limits.max_retries})", dev, short)
         if state.replans >= limits.max_replans:
             return Decision("hold", k, f"tip {dev:.2f} mm from the plan after "
                             f"{state.replans} replans", dev, short, stop=DEVIATION)
-        return Decision("replan", k, f"tip {dev:.2f} mm from the plan", dev, short)
-    if dev > limits.correct_mm and abs(short) > 0.25 * limits.correct_mm:
+        return Decision("replan", k, f"tip {side:.2f} mm beside the plan (tolerance "
+                        f"{tol:.1f} mm)", dev, short)
+    if (dev > limits.correct_mm and abs(short) > 0.5 * limits.correct_mm
+            and state.step_corrections < limits.corrections_per_step):
         if state.corrections >= limits.max_corrections:
             return Decision("hold", k, "too many corrections", dev, short, stop=DEVIATION)
-        short = float(np.clip(short, -limits.max_correction_mm, limits.max_correction_mm))
+        short = float(np.clip(limits.correction_gain * short, -limits.max_correction_mm,
+                              limits.max_correction_mm))
         return Decision("correct", k, f"tip {dev:.2f} mm off, {short:+.2f} mm along the path",
                         dev, short)
     if last_step:
@@ -210,7 +241,12 @@ def target_axes(step: dict, state: LoopState) -> dict:
     accumulated insertion correction."""
     out = {a: float(step["absolute"][a]) + state.base[a] for a in AXES}
     out["guidewire_insertion_mm"] += state.insertion_offset_mm
+    if state.catheter_follows:  # but never behind the start configuration
+        out["catheter_insertion_mm"] = max(
+            out["catheter_insertion_mm"] + state.insertion_offset_mm, state.base["catheter_insertion_mm"])
     out["guidewire_rotation_deg"] += state.roll_offset_deg
+    if state.catheter_follows:
+        out["catheter_rotation_deg"] += state.roll_offset_deg
     return out
 
 
@@ -247,8 +283,10 @@ class NavigationLoop:
                  mm_per_px: float, at_goal: Callable, replan: Callable | None = None,
                  limits: LoopLimits = LoopLimits(), sink: Callable[[dict], None] | None = None,
                  clock: Callable[[], float] = time.monotonic,
-                 observable: Callable[[np.ndarray, dict], bool] | None = None):
+                 observable: Callable[[np.ndarray, dict], bool] | None = None,
+                 node_radius: Callable[[np.ndarray], np.ndarray] | None = None):
         self.observable = observable or (lambda px, axes: True)
+        self.node_radius = node_radius or (lambda pts: np.zeros(len(pts)))
         self.robot, self.observer, self.project = robot, observer, project
         self.mm_per_px, self.at_goal, self.replan_fn = mm_per_px, at_goal, replan
         self.limits, self.sink, self.clock = limits, sink or (lambda e: None), clock
@@ -260,14 +298,18 @@ class NavigationLoop:
 
     def _set_plan(self, plan) -> None:
         self.plan = plan
+        ex = plan.get("execution", {}) if isinstance(plan, dict) else {}
+        self.state.catheter_follows = ex.get("follow_gap_mm") is not None
         self.points = node_points(plan)
         self.steps = plan_steps(plan)
         self.points_px = np.asarray(self.project(self.points), float)
+        self.radii = np.asarray(self.node_radius(self.points), float)
 
     def _counters(self) -> dict:
         """The state a decision depends on besides the observation (for replay)."""
         st = self.state
-        return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections}
+        return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections,
+                "step_corrections": st.step_corrections}
 
     def _emit(self, kind: str, **data) -> None:
         self.sink({"type": kind, "t": self.clock(), **data})
@@ -305,7 +347,8 @@ class NavigationLoop:
                        self.latencies_ms, self.replan_ms)
 
     def _command(self, axes: dict, move_id: str, arrival: float | None) -> None:
-        """Send one target (split into moves of at most max_rotation_step_deg) and wait."""
+        """Send one target (split into moves of at most max_rotation_step_deg and
+        max_insertion_step_mm) and wait for each."""
         from navigator.robot.base import AxisPositions
 
         st = self.state
@@ -313,7 +356,9 @@ class NavigationLoop:
             self.latencies_ms.append((self.clock() - arrival) * 1e3)
         prev = st.last_axes or dict.fromkeys(AXES, 0.0)
         turn = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_deg"))
-        parts = max(1, int(np.ceil(turn / self.limits.max_rotation_step_deg)))
+        push = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_mm"))
+        parts = max(1, int(np.ceil(turn / self.limits.max_rotation_step_deg)),
+                    int(np.ceil(push / self.limits.max_insertion_step_mm)))
         for i in range(1, parts + 1):
             target = {a: prev[a] + (axes[a] - prev[a]) * i / parts for a in AXES}
             mid = move_id if i == parts else f"{move_id}-part{i}"
@@ -351,12 +396,13 @@ class NavigationLoop:
             at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
                          self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
-                         self.points_px)
+                         self.points_px, float(self.radii[k]))
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
                        tip_mm=None if obs.tip_mm is None else list(map(float, obs.tip_mm)),
-                       expected_px=list(map(float, self.points_px[k])), state=self._counters())
+                       expected_px=list(map(float, self.points_px[k])), state=self._counters(),
+                       radius_mm=float(self.radii[k]))
             if obs.found or dec.kind != "continue":
                 return obs, dec
 
@@ -381,10 +427,12 @@ class NavigationLoop:
                 if obs.found and dec.deviation_mm <= lim.correct_mm:
                     st.good_step = st.step
                 st.step += 1
+                st.step_corrections = 0
             elif dec.kind == "retry":
                 self._retry(axes)
             elif dec.kind == "correct":
                 st.corrections += 1
+                st.step_corrections += 1
                 st.insertion_offset_mm += dec.shortfall_mm
             elif dec.kind == "replan":
                 if not self._replan(obs, axes):
@@ -404,6 +452,8 @@ class NavigationLoop:
             back["catheter_insertion_mm"] + 0.0)
         if g < 0:
             back["guidewire_rotation_deg"] = st.base["guidewire_rotation_deg"] + st.roll_offset_deg
+            if st.catheter_follows:
+                back["catheter_rotation_deg"] = st.base["catheter_rotation_deg"] + st.roll_offset_deg
         self._emit("retry", attempt=st.retries, roll_offset_deg=st.roll_offset_deg,
                    back_to_step=g)
         self._command(back, f"plan{st.replans}-retry{st.retries}-c{st.commands}", None)

@@ -87,7 +87,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 agree += want["kind"] == "continue"
                 continue
             got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, obs.timestamp,
-                         goal, k == len(pts) - 1, registration.project(carm, pts))
+                         goal, k == len(pts) - 1, registration.project(carm, pts),
+                         float(ev.get("radius_mm", 0.0)))
             if got.kind == want["kind"]:
                 agree += 1
             else:

@@ -79,22 +79,29 @@ def _unwrap(angle: float, previous: float) -> float:
 
 
 def steering_rolls_deg(points: np.ndarray, T: np.ndarray, U: np.ndarray,
-                       lookahead_mm: float) -> np.ndarray:
-    """(N,) roll (deg, unwrapped) to hold while the tip is at node k heading to k+1."""
+                       lookahead_mm: float, window_mm: float = 6.0) -> np.ndarray:
+    """(N,) roll (deg, unwrapped) to hold while the tip is at node k heading to k+1.
+
+    The tip's heading is taken over the last `window_mm` of path (planned nodes zigzag on
+    the wall triangles), the turn towards the first node `lookahead_mm` ahead."""
     n = len(points)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     rolls = np.zeros(n)
     prev = 0.0
     for k in range(n):
-        j = int(np.searchsorted(s, s[k] + lookahead_mm))
-        j = min(max(j, k + 1), n - 1)
-        phi = roll_towards_deg(T[k], U[k], points[j] - points[k]) if j > k else None
+        j = min(max(int(np.searchsorted(s, s[k] + lookahead_mm)), k + 1), n - 1)
+        i = max(int(np.searchsorted(s, s[k] - window_mm)) - 1, 0)
+        heading = _unit(points[k] - points[i]) if i < k else T[k]
+        if np.linalg.norm(heading) == 0:
+            heading = T[k]
+        u = U[k] - np.dot(U[k], heading) * heading
+        phi = roll_towards_deg(heading, _unit(u), points[j] - points[k]) if j > k else None
         prev = prev if phi is None else _unwrap(phi, prev)
         rolls[k] = prev
     return rolls
 
 
-def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 8.0,
+def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
                  follow_gap_mm: float | None = 10.0) -> dict:
     """A copy of the plan (dict) whose steps roll both tools so the bent tips point along
     the path, with the catheter following the wire `follow_gap_mm` behind (None: the plan's

@@ -198,7 +198,7 @@ def test_decide_is_pure_and_classifies_by_thresholds():
     assert L.decide(at(0, 5.0), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False,
                     False).kind == "replan"
     short = L.decide(at(-2.0), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False, False)
-    assert short.shortfall_mm == pytest.approx(2.0)
+    assert short.shortfall_mm == pytest.approx(lim.correction_gain * 2.0)
 
 
 class RollSensitiveTip(TipFollowsInsertion):

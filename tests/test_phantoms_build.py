@@ -8,7 +8,11 @@ import trimesh
 
 from navigator.anatomy import phantoms as P
 from navigator.anatomy._implicit import (
-    edge_counts_ok, mesh_tubes, n_components, winding_numbers)
+    edge_counts_ok,
+    mesh_tubes,
+    n_components,
+    winding_numbers,
+)
 from navigator.anatomy.model import Anatomy
 from navigator.errors import InputError
 

@@ -107,7 +107,7 @@ def test_start_outside_the_lumen_is_an_input_error():
     an = shapes.straight_tube(length_mm=60, radius_mm=5, faces=2000)
     S = build_surface(an)
     with pytest.raises(InputError, match="outside the lumen"):
-        start_node(S, np.array([20.0, 0, 30]), np.array([0, 0, 1.0]))
+        start_node(S, np.array([20.0, 0, 30]), np.array([0, 0, 1.0]))   # 15 mm outside
     with pytest.raises(InputError, match="open end"):
         start_node(S, np.array([0.0, 0, 10]), np.array([0, 0, 1.0]))
 
@@ -132,9 +132,10 @@ def test_bad_parameters_are_input_errors():
 def test_an_observed_tip_touching_the_wall_snaps_to_it_instead_of_flying_on():
     an = shapes.straight_tube(length_mm=120, radius_mm=5, faces=4000)
     S = build_surface(an)
-    p = np.array([4.5, 0, 30.0])                     # 0.5 mm inside the wall
-    q, f, n = start_node(S, p, np.array([0, 0, 1.0]), snap_mm=1.0)
-    assert np.linalg.norm(q - p) < 0.6 and q[2] == pytest.approx(30.0, abs=0.3)
+    for x in (4.7, 5.5):                              # 0.3 mm inside, 0.5 mm outside the wall
+        p = np.array([x, 0, 30.0])
+        q, f, n = start_node(S, p, np.array([0, 0, 1.0]))
+        assert np.linalg.norm(q - p) < 0.7 and q[2] == pytest.approx(30.0, abs=0.3)
 
 
 def test_replanning_from_a_point_on_a_previous_path_reaches_the_goal(phantoms):
@@ -142,7 +143,7 @@ def test_replanning_from_a_point_on_a_previous_path_reaches_the_goal(phantoms):
     base = plan(an, "RCCA", params=PlannerParams(seed=0))
     i = len(base.nodes) // 2
     d = base.points[i + 1] - base.points[i]
-    p = plan(an, "RCCA", start_point=base.points[i] - 0.5 * np.array(base.nodes[i].normal),
+    p = plan(an, "RCCA", start_point=base.points[i] - 0.3 * np.array(base.nodes[i].normal),
              start_direction=d, params=PlannerParams(seed=1))
     assert p.success and np.linalg.norm(p.points[0] - base.points[i]) < 1.0
 

@@ -105,27 +105,25 @@ def _radial_offsets(P, from_deg=0.0):
     return off, np.hypot(off, d[inb][:, 1])
 
 
-def test_wire_pushed_through_a_bend_with_friction_lies_on_its_outer_side(bend):
-    m = twin(bend, "realistic")
-    sh = insert(m, 150.0, step=3.0)
-    off, _ = _radial_offsets(sh.guidewire)
-    assert len(off) > 20 and off.min() > 0.0  # the whole arc in the outer half ...
-    assert off.mean() > 0.6 * TUBE_R  # ... and mostly near the outer wall
-    # a frictionless wire relaxes to the shortest, least-bent line: the inner wall
-    off0, _ = _radial_offsets(insert(twin(bend, "perfect"), 150.0, step=3.0).guidewire)
-    assert off0.mean() < -0.5 * TUBE_R
-
-
-def test_frictionless_wire_tip_slides_along_the_outer_wall_of_a_bend(bend):
-    m = twin(bend, "perfect")
+@pytest.mark.parametrize("name", ["perfect", "realistic"])
+def test_wire_advancing_into_a_bend_lies_on_the_outer_wall(bend, name):
+    m = twin(bend, name)
     insert(m, 60.0, step=3.0)
-    for L in (75.0, 84.0, 93.0):  # tip inside the bend: it presses on the outer wall
+    for L in (78.0, 87.0, 96.0):  # tip inside the bend: deflected by the outer wall
         sh = m.update(ax(L))
-        off, _ = _radial_offsets(sh.guidewire[-1:])
-        assert len(off) == 1 and off[0] > 0.5 * TUBE_R
         _, _, wall = closest_points(m.surface, sh.guidewire[-1:])
-        assert wall[0] < m.params.guidewire.radius_mm + 0.1  # touching the wall
-        assert sh.contacts >= 1
+        assert wall[0] < m.params.guidewire.radius_mm + 0.1  # the tip touches the wall ...
+        off, _ = _radial_offsets(sh.guidewire)  # entry -> tip
+        assert len(off) >= 6 and off[-len(off) // 3:].min() > 0.0  # distal third outside ...
+        assert off[-1] > 0.6 * TUBE_R  # ... and its tip on the outer wall
+
+
+def test_wire_pushed_far_beyond_a_bend_relaxes_to_the_inner_wall_with_low_friction(bend):
+    # a stiff wire whose tip has left the bend takes the least-bent line across it
+    # (outer - inner - outer); the hydrophilic coating's low friction does not hold it out
+    for name in ("perfect", "realistic"):
+        off, _ = _radial_offsets(insert(twin(bend, name), 150.0, step=3.0).guidewire)
+        assert len(off) > 20 and off.min() < -(TUBE_R - 1.0)
 
 
 def test_base_rotation_turns_the_tip_bend_plane_one_to_one_when_perfect(tube):

@@ -43,7 +43,6 @@ class Cap:
 @njit(cache=True)
 def _splat(field, origin, h, pa, pb, ra, rb, band):
     """field[i,j,k] = min(field, distance to the cone segments - radius); only near them."""
-    nx, ny, nz = field.shape
     for s in range(pa.shape[0]):
         rmax = max(ra[s], rb[s]) + band
         lo = np.empty(3, np.int64)
@@ -385,7 +384,7 @@ def n_components(faces: np.ndarray, n_vertices: int) -> int:
     rows = np.repeat(np.arange(len(faces)), 3)
     m = coo_matrix((np.ones(len(rows)), (rows, faces.ravel())),
                    shape=(len(faces), n_vertices)).tocsr()
-    n, labels = connected_components(m @ m.T, directed=False)
+    n, _ = connected_components(m @ m.T, directed=False)
     return int(n)
 
 

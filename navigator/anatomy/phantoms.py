@@ -1,11 +1,17 @@
 """Built-in aortic arch phantoms (mm, LPS world frame), the paper's three variants.
 
-- `classic` (Type I): BCA (splitting into RSA and RCCA), LCCA, LSA separate, from the top
-  of the arch; takeoff angles 65-90 deg.
-- `bovine` (Type II): BCA and LCCA share one ostium; takeoff angles 45-65 deg.
-- `vertebral` (Type III, elongated arch): the branches arise from the upward-curving part
-  of the arch, the left vertebral artery directly from the arch between LCCA and LSA;
-  takeoff angles 25-45 deg.
+The paper pairs the variants with arch types I, II, III; so do the takeoff angles here
+(its failure analysis: Type I 65-90 deg ... Type III 25-45 deg; Type II in between).
+
+- `classic` (Type I): BCA, LCCA, LSA separate from the top of the arch; arch-branch
+  takeoff angles 65-90 deg.
+- `bovine` (Type II): BCA and LCCA share one ostium, then part; 45-65 deg.
+- `vertebral` (Type III, a taller ascending aorta): BCA and LCCA arise from the upward-
+  curving part of the arch, the left vertebral artery directly from the arch between LCCA
+  and LSA; all lean downstream, 25-45 deg.
+In all three the BCA (6 mm radius, tapering to 4.5) splits into the RCCA (3.5 mm, 28 deg off
+the BCA) and the RSA (4.5 mm, 72 deg); LCCA 3.5, LSA 5, vertebral 2 mm radius; ascending
+aorta 15 mm, arch tapering to 12.5, descending 12.5 -> 11.5 mm over about 200 mm.
 
 Geometry: each vessel is a centerline made of straight runs and circular turns (tangent
 continuous) with a radius profile. The aorta lies in the arch plane spanned by +z and
@@ -42,7 +48,6 @@ PHANTOMS = ("classic", "bovine", "vertebral")
 _PHI = np.radians(40.0)
 _U = np.array([np.cos(_PHI), np.sin(_PHI), 0.0])  # arch plane horizontal: ascending -> descending
 _Z = np.array([0.0, 0.0, 1.0])
-_W = np.cross(_Z, _U)  # arch plane normal (posterior-right)
 _X = np.array([1.0, 0.0, 0.0])  # patient left
 _Y = np.array([0.0, 1.0, 0.0])  # posterior
 
@@ -120,14 +125,13 @@ def _aorta(asc_mm: float, tilt_deg: float, rho: float, desc_mm: float):
     return pts, tans, np.interp(s, knots_s, knots_r)
 
 
-def _branch_start(parent_pts, parent_tans, parent_r, s_frac_or_idx, alpha_deg, gamma_deg,
+def _branch_start(parent_pts, parent_tans, parent_r, i, alpha_deg, gamma_deg,
                   r_branch, blend_mm):
     """(p0, d): start point inside the parent and initial direction of a branch.
 
-    The direction makes exactly `alpha_deg` with the parent's tangent; `gamma_deg` swings it
-    out of the arch plane (toward +w) around the tangent.
+    The direction makes exactly `alpha_deg` with the parent's tangent at index `i`;
+    `gamma_deg` swings it out of the arch plane around the tangent.
     """
-    i = s_frac_or_idx
     c, tan, R = parent_pts[i], parent_tans[i], parent_r[i]
     up = _Z - (_Z @ tan) * tan
     if np.linalg.norm(up) < 1e-6:
@@ -340,6 +344,6 @@ def build_phantom(kind: str, faces: int = 1000) -> Anatomy:
     r_min = min(float(v.radii.min()) for v in vs)
     # grid fine enough for the thinnest vessel (coarser when the result is coarse anyway)
     h_max = min(1.2, (0.6 if faces <= 5000 else 0.45) * r_min)
-    v, f, caps, h = mesh_tubes(_tubes(vs), faces, h_max=h_max)
+    v, f, caps, _ = mesh_tubes(_tubes(vs), faces, h_max=h_max)
     marks = _landmarks({x.name: x for x in vs})
     return Anatomy(v, f, marks, caps, name=kind, source=f"phantom:{kind}:faces={faces}")

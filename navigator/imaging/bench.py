@@ -59,7 +59,7 @@ def _stats(v: list) -> dict:
 
 def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic", "bovine", "vertebral"),
                          targets=("LCCA", "RCCA"), noises=("low", "medium", "high"), roadmaps=(False, True),
-                         faces: int = 4000, seed: int = 0, fps: float = 15.0, progress=None) -> dict:
+                         faces: int = 4000, seed: int = 0, speed_mm_s: float = 20.0, progress=None) -> dict:
     """Render, segment and track; return metrics grouped by condition and overall."""
     from navigator.anatomy.phantoms import build_phantom
     from navigator.imaging import scenes
@@ -74,7 +74,8 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
     base = load_carm()
     groups: dict[str, _Acc] = {}
     failures: list[dict] = []
-    times = {"render": [], "segment": [], "track": [], "ridge": [], "label": [], "path": [], "refine": []}
+    times = {"render": [], "segment": [], "track": [], "perception_cpu": [], "ridge": [], "label": [], "path": [],
+             "refine": []}
     t_start = time.perf_counter()
     seq_i = 0
     mmpp = None
@@ -98,6 +99,7 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
             tool_label, r_wire, r_cath = TOOLS[seq_i % len(TOOLS)]
             seq_i += 1
             ins = np.linspace(s_lo, s_hi, frames)
+            stamps = (ins - ins[0]) / speed_mm_s            # s: the wire advances at speed_mm_s
             gaps = 20.0 + 20.0 * (0.5 + 0.5 * np.sin(np.linspace(0, 3 * np.pi, frames)))
             rolls = np.linspace(0.0, 300.0, frames)
             poses = [scenes.tool_pose(path, s, gap_mm=g, roll_deg=r) for s, g, r in zip(ins, gaps, rolls)]
@@ -116,18 +118,20 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
                         img, truth = rend.render(pose.guidewire, pose.catheter, r_wire, r_cath, roadmap=roadmap,
                                                  noise=noise, seed=fseed)
                         t1 = time.perf_counter()
-                        pr, _ = tracker.predict(k / fps)
+                        c1 = time.process_time()
+                        pr, _ = tracker.predict(stamps[k])
                         det = segment_wire(img, mmpp, prior_tip_px=pr)
                         t2 = time.perf_counter()
-                        st = tracker.update(k / fps, det.tip_px if det.found else None)
+                        st = tracker.update(stamps[k], det.tip_px if det.found else None)
                         t3 = time.perf_counter()
+                        times["perception_cpu"].append((time.process_time() - c1) * 1e3)
                         times["render"].append((t1 - t0) * 1e3)
                         times["segment"].append((t2 - t1) * 1e3)
                         times["track"].append((t3 - t2) * 1e3)
                         for stage in ("ridge", "label", "path", "refine"):
                             if stage in det.timings_ms:
                                 times[stage].append(det.timings_ms[stage])
-                        ts.append(k / fps)
+                        ts.append(stamps[k])
                         dets.append(det.tip_px if det.found else np.full(2, np.nan))
                         truths.append(truth.tip_px if truth.tip_visible else np.full(2, np.nan))
                         if not truth.tip_visible:
@@ -234,7 +238,9 @@ def format_table(res: dict) -> str:
     lines.append("time per frame (ms, median / p95 / max): " + ", ".join(
         f"{k} {v['median']:.2f}/{v['p95']:.2f}/{v['max']:.2f}" for k, v in tm.items() if k != "precompute_s"))
     seg_track = tm["segment"]["median"] + tm["track"]["median"]
-    lines.append(f"perception (segment + track) median {seg_track:.2f} ms vs aim < {a['per_frame_ms']:.0f} ms; "
+    lines.append(f"perception (segment + track) median {seg_track:.2f} ms wall, "
+                 f"{tm['perception_cpu']['median']:.2f} ms CPU (p95 {tm['perception_cpu']['p95']:.2f}) "
+                 f"vs aim < {a['per_frame_ms']:.0f} ms; "
                  f"static precompute per phantom {np.mean([0] + [tm['precompute_s']['median']]):.2f} s "
                  f"(once per anatomy and rig); wall {res['wall_s']:.1f} s")
     return "\n".join(lines)

@@ -31,6 +31,9 @@ from numba import njit
 from navigator.errors import InputError
 
 
+_DEBUG = False
+
+
 @dataclass(frozen=True)
 class SegmentParams:
     """Tuning of `segment_wire` (pixels of the working image unless named _mm / _full)."""
@@ -43,8 +46,9 @@ class SegmentParams:
     min_wire_mm: float = 1.5        # shortest visible wire beyond the catheter
     catheter_probe_mm: float = 0.58 # lateral probe: beyond a 0.038" wire's radius, inside a 4 F catheter
     catheter_ratio: float = 0.2     # darkness at the probe / at the centre above this: catheter
-    catheter_probe_max_mm: float = 0.8  # ... but inside a 5 F catheter
+    catheter_probe_max_mm: float = 0.85 # ... but inside a 5 F catheter
     wire_max_fwhm_mm: float = 1.05  # a path this wide (FWHM) everywhere is a catheter (0.038" < 1 mm)
+    catheter_min_ratio: float = 0.07  # ... and at least this fraction of the centre darkness
     catheter_step_t: float = 6.0    # t statistic of the catheter's darkness beside the path
     trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
     catheter_max_mm: float = 2.4    # widest catheter expected (7 F): the background lies beyond
@@ -309,7 +313,7 @@ def _base_is_last(path: np.ndarray, w: int, h: int, prior_tip_px, near_px: float
     def border(q):
         return min(q[0], q[1], w - 1 - q[0], h - 1 - q[1])
     b0, b1 = border(path[0]), border(path[-1])
-    if min(b0, b1) < 16.0 and abs(b0 - b1) > 16.0:
+    if min(b0, b1) < 48.0 and max(b0, b1) > 3.0 * min(b0, b1) + 24.0:
         return b1 < b0
     if prior_tip_px is not None and np.isfinite(prior_tip_px).all():
         pr = np.asarray(prior_tip_px, dtype=np.float64)
@@ -489,6 +493,12 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     m = max(3, int(s[-1] / 1.5) + 1)
     ss = np.linspace(0, s[-1], m)
     path = np.stack([np.interp(ss, s, full[:, 0]), np.interp(ss, s, full[:, 1])], axis=1)
+    # path ends closer to the image border than a lateral profile cannot be classified: cut
+    bd = np.minimum.reduce([path[:, 0], path[:, 1], w - 1 - path[:, 0], h - 1 - path[:, 1]])
+    inner = np.nonzero(bd >= p.profile_half_full + 1.0)[0]
+    if len(inner) < 3:
+        return _not_found("tool only at the image border", timings, score, full)
+    path = path[inner[0]:inner[-1] + 1]
     nrm = _unit_normals(path, 3)
     step = 0.5
     prof = _lateral_profiles(grey, np.ascontiguousarray(path), np.ascontiguousarray(nrm),
@@ -505,12 +515,15 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     n = len(path)
     n_end = max(3, n // 5)
     fwhm_thin = min(float(np.median(width[:n_end])), float(np.median(width[-n_end:])))
-    o_probe = float(np.clip(0.5 * fwhm_thin + 1.7, o_in, p.catheter_probe_max_mm / mm_per_px))
+    o_probe = float(np.clip(0.5 * fwhm_thin + 2.2, o_in, p.catheter_probe_max_mm / mm_per_px))
     off = (np.arange(prof.shape[1]) - prof.shape[1] // 2) * step
     ring_l = (off >= -o_probe - 0.75) & (off <= -o_probe + 0.75)
     ring_r = (off >= o_probe - 0.75) & (off <= o_probe + 0.75)
     dark = bgp - prof
-    side = np.minimum(dark[:, ring_l].mean(1), dark[:, ring_r].mean(1))
+    bg0 = np.maximum(bgp[:, bgp.shape[1] // 2], 1e-6)
+    # relative darkness (1 - transmission): the same catheter reads the same over bone or lung
+    side = np.minimum(dark[:, ring_l].mean(1), dark[:, ring_r].mean(1)) / bg0
+    depth = depth / bg0
     # a catheter end: its body is still dark at the probe (significantly, against the noise
     # of the probe signal); both ends -> the wire never leaves the catheter
     sig = 1.4826 * float(np.median(np.abs(np.diff(side)))) / np.sqrt(2.0) + 1e-9
@@ -519,19 +532,26 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     def cath_end(sl):
         sv, dv = side[sl], depth[sl]
         return (sv.mean() / (sig / np.sqrt(len(sv))) > p.catheter_step_t
-                and sv.mean() > p.catheter_ratio * 0.5 * float(np.median(dv)))
+                and sv.mean() > p.catheter_min_ratio * float(np.median(dv)))
 
     c0, c1 = cath_end(slice(0, m)), cath_end(slice(n - m, n))
+    if _DEBUG:
+        for nm, sl in (("start", slice(0, m)), ("end", slice(n - m, n))):
+            print(nm, "t", side[sl].mean() / (sig / np.sqrt(m)), "ratio", side[sl].mean() / np.median(depth[sl]),
+                  "probe", o_probe, "fwhm_thin", fwhm_thin)
     if c0 and c1:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
                              path, float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
     if c0 or c1:
-        # the catheter tip: one change point (two-segment constant fit) of the darkness beside
-        # the path (the wire inside the catheter does not change it)
-        k_split, _, _, _ = _change_point(_median_filter_1d(side, 5), 3)
-        k_split = k_split if k_split is not None else n // 2
+        # the catheter tip: the last sample (from the catheter end) still dark beside the path
+        # (a threshold, not a level fit: the catheter's darkness varies with its inclination)
+        side_c = side if c0 else side[::-1]
+        side_f = _median_filter_1d(side_c, 5)
+        thr = max(4.0 * sig, 0.35 * float(np.median(side_c[:m])))
+        above = np.nonzero(side_f > thr)[0]
+        k_split = int(above[-1]) + 1 if len(above) else m // 2    # the last catheter-dark sample
         flip = c1                                 # the catheter end is the base
-        k0 = k_split if c0 else n - k_split
+        k0 = k_split
         has_cath = True
     else:                                         # no catheter seen: all wire
         has_cath, k0 = False, 0

@@ -224,12 +224,13 @@ def root_direction(axis: np.ndarray, n_init: np.ndarray, tau_bend_deg: float) ->
 def plan(anatomy, target: str, start_point=None, start_direction=None,
          params: PlannerParams = PlannerParams(), backend: str = "fast",
          tree: PlannerTree | None = None, catheter: str | None = None,
-         snap_mm: float = 1.0) -> Plan:
+         snap_mm: float = 0.5) -> Plan:
     """Plan a path from a start point (mm, in the lumen) to `target` ("LCCA" / "RCCA").
 
     start_point / start_direction (mm / unit): the wire tip and its axis; the start node is
-    the first wall contact along that axis; a tip within `snap_mm` of the wall is already in
-    contact and snaps to the closest wall point (replanning from an observed tip).
+    the first wall contact along that axis; a tip in the lumen within `snap_mm` of the wall
+    (or outside it within 3 mm) is already in contact and snaps to the closest wall point
+    (replanning from an observed tip).
     None: the anatomy's 'start' landmark, else the descending aorta landmark, along the
     vessel axis towards the arch (`start.default_start`). Deterministic for params.seed. `catheter` only labels the
     plan (theta comes from params). Returns a Plan; success False with `reason` when no

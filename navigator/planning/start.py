@@ -23,14 +23,15 @@ def _geometry(backend: str):
     return geo
 
 
-def start_node(S, start_point, direction, backend: str = "fast",
-               snap_mm: float = 1.0) -> tuple[np.ndarray, int, np.ndarray]:
+def start_node(S, start_point, direction, backend: str = "fast", snap_mm: float = 0.5,
+               outside_snap_mm: float = 3.0) -> tuple[np.ndarray, int, np.ndarray]:
     """(q_init (3,) mm, face, n_init (3,)): where the wire first touches the wall.
 
-    A start point within `snap_mm` of the wall (an observed tip already in contact, inside
-    or just outside the lumen) snaps to the closest wall point. Otherwise, from a point in
-    the lumen, the first wall hit of start_point + t direction. Raises InputError when the
-    point is outside the lumen or the axis leaves through an open end.
+    From a point in the lumen: the first wall hit of start_point + t direction, unless the
+    point is within `snap_mm` of the wall (an observed tip already in contact), which snaps
+    to the closest wall point. A point outside the lumen within `outside_snap_mm` (a tip
+    registered just beyond the wall) also snaps. Raises InputError when the point is
+    farther outside or the axis leaves through an open end.
     """
     geo = _geometry(backend)
     p = np.asarray(start_point, dtype=np.float64).reshape(3)
@@ -41,9 +42,10 @@ def start_node(S, start_point, direction, backend: str = "fast",
                          "numbers and a non-zero direction")
     d = d / nd
     q, f, dist = geo.closest_point(S, p)
-    if f >= 0 and dist <= snap_mm:
+    inside = geo.contains(S, p)
+    if f >= 0 and dist <= (snap_mm if inside else outside_snap_mm):
         return np.asarray(q, dtype=np.float64).copy(), int(f), S.normals[f].copy()
-    if geo.contains(S, p):
+    if inside:
         t, f, q = geo.ray_first_hit(S, p, d, math.inf, -1)
         if f >= 0:
             return np.asarray(q, dtype=np.float64).copy(), int(f), S.normals[f].copy()

@@ -1,20 +1,21 @@
 """Compiled quasi-static solver of one discrete elastic rod in frictional contact with a wall.
 
 Nodes are indexed from the distal tip (node 0) towards the base; the last `N_FIX` nodes sit
-on the entry line and are fixed (the clamp). The equilibrium minimises
+on the entry line and are fixed (the clamp). Each solve minimises the incremental energy
 
-    E = sum_i kb_i/2 |x_{i-1} - 2 x_i + x_{i+1} - c0_i|^2        bending about the natural shape
-      + sum_j ks_j/2 (|x_{j+1} - x_j| - h)^2                       stretching
-      + sum_i kc/2 max(0, g_i)^2                                   wall penalty, g = sd + r
-      + sum_i kc/2 |P_i (x_i - a_i)|^2                             friction spring to anchor a_i
+    E = sum_i kb_i/2 |x_{i-1} - 2 x_i + x_{i+1} - c0_i(x)|^2     bending about the natural shape
+      + sum_j ks_j/2 (|x_{j+1} - x_j| - h)^2                       stretching (plus projection)
+      + sum_i,k phi(g_ik)                                          C2 wall penalty, g = sd + r
+      + sum_i huber(|P_i (x_i - a_i)|; mu N_i)                     Coulomb friction potential
       - sum_i w_i . x_i                                            weight
 
-(discrete elastic rod, Bergou et al. 2008, with the second difference standing in for the
-curvature binormal; twist is quasi-static, so the material frame is the parallel-transport
-frame from the clamp rotated by the transmitted tip angle phi). Gauss-Newton steps with a
-banded Cholesky solve, a trust region on node moves, and a Coulomb return mapping of the
-anchors (|friction| <= mu * normal force) after each step, which makes the result depend on
-the history. Units: mm, N, radians.
+(a discrete elastic rod, Bergou et al. 2008, with the second difference standing in for
+the curvature binormal; twist is quasi-static, so the material frame is the parallel-
+transport frame from the clamp rotated by the transmitted tip angle phi). The wall is the
+closest face's plane plus its convex neighbours' (`navigator.geometry.fast.closest_point`).
+Newton steps on a banded Hessian (banded Cholesky), a trust region and a backtracking line
+search, an inextensibility projection, and a return mapping of the friction anchors at
+equilibrium, which makes the result depend on the history. Units: mm, N, radians.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from navigator.geometry.fast import closest_point
 
 N_FIX = 2  # clamp nodes on the entry line
 KP = 4  # contact planes per node
-FIXED_LIM = True
+ACCEL = 4.0  # extrapolation factor along the previous move (tried once per iteration)
 BW = 8  # half bandwidth in scalar dofs: bending couples nodes i-2..i+2
 
 
@@ -250,23 +251,22 @@ def _normal_force(X, i, npl, pg, pn, x0, kc, delta):
 
 
 @njit(cache=True)
-def _friction_limits(X, A, anchored, active, npl, pg, pn, x0, nf, mu, kc, delta, fnode,
-                     lim, use_prev):
+def _friction_limits(X, A, anchored, active, nf, mu, kc, fnode, lim):
     """Per node: the slip distance lim = mu N / kc of the friction potential (mm).
 
     Friction is the incremental potential of Coulomb's law, a Huber function of the
     tangential move from the anchor a: kc/2 |P(x - a)|^2 while sticking (|.| <= lim), and
     mu N (|P(x - a)| - lim/2) while sliding, so a sliding node feels a constant force
-    mu N against its motion and no stiffness along it. N is the current normal force or,
-    with use_prev, the last equilibrium's (fnode), so that a start guess pushed into the
-    wall does not inflate friction. A node coming into contact is anchored where it is."""
+    mu N against its motion and no stiffness along it. N is the last equilibrium's normal
+    force (fnode, lagged by one sub-step), which keeps the potential fixed during a solve
+    and keeps a start guess pushed into the wall from inflating friction. A node coming
+    into contact is anchored where it is."""
     for i in range(nf):
         if not active[i]:
             anchored[i] = False
             lim[i] = 0.0
             continue
-        fn = fnode[i] if use_prev else _normal_force(X, i, npl, pg, pn, x0, kc, delta)
-        lim[i] = mu * fn / kc
+        lim[i] = mu * fnode[i] / kc
         if not anchored[i]:
             A[i] = X[i]
             anchored[i] = True
@@ -341,8 +341,7 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
             active[i] = g[1] > 0 and g[0] > -delta - max_step
             clear[i] = -g[0] - delta - 0.05 * rad[i] if not active[i] else -1.0
             moved[i] = 0.0
-        _friction_limits(X, A, anchored, active, npl, pg, pn, x0, nf, mu, kc, delta, fnode,
-                         lim, FIXED_LIM or it == 1)
+        _friction_limits(X, A, anchored, active, nf, mu, kc, fnode, lim)
         H = np.zeros((nd, BW + 1))
         grad = np.zeros(nd)
         # bending: r = x_{i-1} - 2 x_i + x_{i+1} - c0_i(x); c0 stays normal to the local
@@ -473,21 +472,17 @@ def solve_rod(S, X, kb, ks, h, rad, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
         pmax = 0.0
         for i in range(nf):
             pmax = max(pmax, math.sqrt(np.dot(prev[i], prev[i])))
-        if it > 1 and scale == 1.0:
+        if it > 1 and scale == 1.0 and ACCEL * pmax <= max_step:
             Xm = Xt.copy()
-            for beta in (8.0, 4.0, 2.0):
-                if beta * pmax > max_step:
-                    continue
-                for i in range(nf):
-                    for a in range(3):
-                        Xm[i, a] = Xt[i, a] + beta * prev[i, a]
-                _inextensible(Xm, nf, h)
-                em = _energy(Xm, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
-                             active, npl, pg, pn, x0, A, anchored, lim, mu, kc, delta)
-                if em < et:
-                    Xt[:, :] = Xm
-                    et = em
-                    break
+            for i in range(nf):
+                for a in range(3):
+                    Xm[i, a] = Xt[i, a] + ACCEL * prev[i, a]
+            _inextensible(Xm, nf, h)
+            em = _energy(Xm, nf, kb, ks, h, wgt, u0, wg, kap_g, phi_g, wc, kap_c, phi_c,
+                         active, npl, pg, pn, x0, A, anchored, lim, mu, kc, delta)
+            if em < et:
+                Xt[:, :] = Xm
+                et = em
         for i in range(nf):
             for a in range(3):
                 prev[i, a] = Xt[i, a] - X[i, a]

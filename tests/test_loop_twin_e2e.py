@@ -1,0 +1,107 @@
+"""End to end on the digital twin: run -> recording -> replay -> analyze, and the CLI."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from navigator.app import RunConfig, run_navigation
+from navigator.cli import build_app
+from navigator.loop import STOP_REASONS, LoopLimits
+from navigator.recording import Recording
+from navigator.replay import replay
+from navigator.twin.rig import TwinSettings
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """A short closed-loop run on the classic phantom (12 commands), recorded."""
+    rec = tmp_path_factory.mktemp("runs") / "classic-rcca"
+    cfg = RunConfig(anatomy="classic", target="rcca", record=rec, seed=0,
+                    twin=TwinSettings(losses="realistic", speedup=200.0),
+                    limits=replace(LoopLimits(), max_steps=12))
+    return run_navigation(cfg), rec
+
+
+def test_twin_run_stops_with_a_known_reason_and_holds_the_robot(short_run):
+    res, rec = short_run
+    assert res.outcome.stop in STOP_REASONS
+    assert res.outcome.decisions, "the loop took no decision"
+    events = Recording.open(rec).events()
+    states = [e for e in events if e.get("type") == "state"]
+    assert states[-1]["state"] in ("held", "goal")
+    if res.outcome.stop != "goal":
+        assert states[-1]["state"] == "held" and states[-1]["reason"]
+
+
+def test_twin_run_records_frames_truth_commands_and_a_rerun_log(short_run):
+    res, rec = short_run
+    r = Recording.open(rec)
+    frames = list(r.frames())
+    assert len(frames) == res.frames > 0
+    assert frames[0][2].shape == (1024, 1024)
+    fev = r.events("frame")
+    assert all("truth" in e and len(e["truth"]["guidewire_tip"]) == 3 for e in fev)
+    cmds = [e for e in r.events() if e.get("type") == "command"]
+    ids = [c["move_id"] for c in cmds]
+    assert len(ids) == len(set(ids)), "a motion was sent twice"
+    assert r.session["plan"]["steps"] and r.session["anatomy"]["sha256"]
+    assert (rec / "run.rrd").stat().st_size > 1000
+
+
+def test_twin_ground_truth_never_reaches_the_controller(short_run):
+    """Decisions are taken from perception: the recorded observed tips differ from the
+    true tips by the perception error, not zero."""
+    res, rec = short_run
+    r = Recording.open(rec)
+    truth = {e["index"]: np.array(e["truth"]["tip_px"]) for e in r.events("frame")}
+    obs = [(e["frame_index"], np.array(e["tip_px"])) for e in r.events()
+           if e.get("type") == "decision" and e.get("tip_px")]
+    assert obs
+    diffs = [np.linalg.norm(truth[i] - p) for i, p in obs if i in truth]
+    assert max(diffs) > 0.0
+
+
+def test_replay_reproduces_the_recorded_decisions(short_run):
+    _res, rec = short_run
+    rep = replay(rec)
+    assert rep["decisions"] > 0
+    assert rep["differences"] == [] and rep["agree"] == rep["decisions"]
+
+
+def test_replay_reports_a_decision_that_differs(short_run, tmp_path):
+    """Tamper with one recorded decision: replay must point at it."""
+    import shutil
+
+    _res, rec = short_run
+    copy = tmp_path / "tampered"
+    shutil.copytree(rec, copy)
+    lines = (copy / "events.jsonl").read_text().splitlines()
+    for i, line in enumerate(lines):
+        ev = json.loads(line)
+        if ev.get("type") == "decision" and ev.get("observable", True) and ev.get("tip_px"):
+            ev["decision"]["kind"] = "hold"
+            lines[i] = json.dumps(ev)
+            break
+    (copy / "events.jsonl").write_text("\n".join(lines) + "\n")
+    rep = replay(copy)
+    assert len(rep["differences"]) == 1 and rep["differences"][0]["recorded"] == "hold"
+
+
+def test_analyze_command_reports_tracking_error_on_the_run(short_run, tmp_path):
+    _res, rec = short_run
+    out = tmp_path / "analysis"
+    result = CliRunner().invoke(build_app(), ["analyze", str(rec), "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.output[result.output.index("{"):])
+    assert data["pooled"]["recordings"] == 1
+    assert (out / "tracking_error.png").exists()
+
+
+def test_source_sim_without_robot_sim_is_refused_clearly():
+    result = CliRunner().invoke(build_app(), ["run", "classic", "--target", "rcca",
+                                              "--source", "sim", "--robot", "none"])
+    assert result.exit_code != 0
+    assert "needs --robot sim" in str(result.exception) + result.output
