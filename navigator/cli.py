@@ -22,6 +22,7 @@ STAGE_CLIS = (
     "navigator.imaging.cli",
     "navigator.robot.cli",
     "navigator.analysis.cli",
+    "navigator.twin.cli",
     "navigator.loop_cli",
 )
 

@@ -23,11 +23,11 @@ import numpy as np
 
 from navigator.anatomy import validate as V
 from navigator.anatomy.model import TARGETS, Anatomy
+from navigator.anatomy.phantoms import PHANTOMS
 from navigator.errors import InputError
 
 log = logging.getLogger("navigator.anatomy")
 
-PHANTOMS = ("classic", "bovine", "vertebral")
 MESH_SUFFIXES = (".stl", ".obj", ".ply")
 DEFAULT_FACES = 1000
 FAR_MM = 2.0  # an annotation point outside the lumen by more than this is "far"

@@ -520,6 +520,8 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     ring_l = (off >= -o_probe - 0.75) & (off <= -o_probe + 0.75)
     ring_r = (off >= o_probe - 0.75) & (off <= o_probe + 0.75)
     dark = bgp - prof
+    ring_la = (off >= -o_in - 0.75) & (off <= -o_in + 0.75)
+    ring_ra = (off >= o_in - 0.75) & (off <= o_in + 0.75)
     bg0 = np.maximum(bgp[:, bgp.shape[1] // 2], 1e-6)
     # relative darkness (1 - transmission): the same catheter reads the same over bone or lung
     side = np.minimum(dark[:, ring_l].mean(1), dark[:, ring_r].mean(1)) / bg0
@@ -537,8 +539,9 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     c0, c1 = cath_end(slice(0, m)), cath_end(slice(n - m, n))
     if _DEBUG:
         for nm, sl in (("start", slice(0, m)), ("end", slice(n - m, n))):
+            ra = np.minimum(dark[:, ring_la].mean(1), dark[:, ring_ra].mean(1))[sl] / bg0[sl]
             print(nm, "t", side[sl].mean() / (sig / np.sqrt(m)), "ratio", side[sl].mean() / np.median(depth[sl]),
-                  "probe", o_probe, "fwhm_thin", fwhm_thin)
+                  "ratioA", ra.mean() / np.median(depth[sl]), "probe", o_probe, "fwhm_thin", fwhm_thin)
     if c0 and c1:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
                              path, float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
