@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from navigator.errors import InputError
+from navigator.paths import calibration_file
 
-DEFAULT_CARM_PATH = Path(__file__).resolve().parents[2] / "calibration" / "carm.toml"
+DEFAULT_CARM_PATH = calibration_file("carm.toml")
 
 _REQUIRED = ("sid_mm", "sod_mm", "detector_px", "pixel_pitch_mm")
 

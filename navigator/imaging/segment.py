@@ -31,9 +31,6 @@ from numba import njit
 from navigator.errors import InputError
 
 
-_DEBUG = False
-
-
 @dataclass(frozen=True)
 class SegmentParams:
     """Tuning of `segment_wire` (pixels of the working image unless named _mm / _full)."""
@@ -46,9 +43,8 @@ class SegmentParams:
     min_wire_mm: float = 1.5        # shortest visible wire beyond the catheter
     catheter_probe_mm: float = 0.58 # lateral probe: beyond a 0.038" wire's radius, inside a 4 F catheter
     catheter_ratio: float = 0.2     # darkness at the probe / at the centre above this: catheter
-    catheter_probe_max_mm: float = 0.85 # ... but inside a 5 F catheter
     wire_max_fwhm_mm: float = 1.05  # a path this wide (FWHM) everywhere is a catheter (0.038" < 1 mm)
-    catheter_min_ratio: float = 0.07  # ... and at least this fraction of the centre darkness
+    catheter_min_ratio: float = 0.18  # ... and at least this fraction of the centre darkness
     catheter_step_t: float = 6.0    # t statistic of the catheter's darkness beside the path
     trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
     catheter_max_mm: float = 2.4    # widest catheter expected (7 F): the background lies beyond
@@ -510,20 +506,16 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     cen = np.where(ok & (np.abs(cen) < 3.0), cen, 0.0)
     path = path + cen[:, None] * nrm          # sub-pixel centreline
     width_s = _median_filter_1d(width, 15)
-    # catheter: still dark at a lateral offset beyond the wire's radius, on both sides; the
-    # probe sits beyond the thinner end's half width (that end is wire if there is one)
+    # catheter: still dark at a lateral offset (0.58 mm) beyond a thin wire's radius, inside
+    # any catheter, on both sides (relative darkness, 1 - transmission, so the same catheter
+    # reads the same over bone or lung)
     n = len(path)
     n_end = max(3, n // 5)
-    fwhm_thin = min(float(np.median(width[:n_end])), float(np.median(width[-n_end:])))
-    o_probe = float(np.clip(0.5 * fwhm_thin + 2.2, o_in, p.catheter_probe_max_mm / mm_per_px))
     off = (np.arange(prof.shape[1]) - prof.shape[1] // 2) * step
-    ring_l = (off >= -o_probe - 0.75) & (off <= -o_probe + 0.75)
-    ring_r = (off >= o_probe - 0.75) & (off <= o_probe + 0.75)
+    ring_l = (off >= -o_in - 0.75) & (off <= -o_in + 0.75)
+    ring_r = (off >= o_in - 0.75) & (off <= o_in + 0.75)
     dark = bgp - prof
-    ring_la = (off >= -o_in - 0.75) & (off <= -o_in + 0.75)
-    ring_ra = (off >= o_in - 0.75) & (off <= o_in + 0.75)
     bg0 = np.maximum(bgp[:, bgp.shape[1] // 2], 1e-6)
-    # relative darkness (1 - transmission): the same catheter reads the same over bone or lung
     side = np.minimum(dark[:, ring_l].mean(1), dark[:, ring_r].mean(1)) / bg0
     depth = depth / bg0
     # a catheter end: its body is still dark at the probe (significantly, against the noise
@@ -536,26 +528,24 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         return (sv.mean() / (sig / np.sqrt(len(sv))) > p.catheter_step_t
                 and sv.mean() > p.catheter_min_ratio * float(np.median(dv)))
 
-    c0, c1 = cath_end(slice(0, m)), cath_end(slice(n - m, n))
-    if _DEBUG:
-        for nm, sl in (("start", slice(0, m)), ("end", slice(n - m, n))):
-            ra = np.minimum(dark[:, ring_la].mean(1), dark[:, ring_ra].mean(1))[sl] / bg0[sl]
-            print(nm, "t", side[sl].mean() / (sig / np.sqrt(m)), "ratio", side[sl].mean() / np.median(depth[sl]),
-                  "ratioA", ra.mean() / np.median(depth[sl]), "probe", o_probe, "fwhm_thin", fwhm_thin)
+    e = 4 if n > 2 * m + 8 else 0           # skip the end samples (a tip's own end profile)
+    c0, c1 = cath_end(slice(e, e + m)), cath_end(slice(n - m - e, n - e))
     if c0 and c1:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
-                             path, float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
+                             path, float("nan"), score, "only catheter visible (both ends are catheter)", timings)
     if c0 or c1:
         # the catheter tip: the last sample (from the catheter end) still dark beside the path
-        # (a threshold, not a level fit: the catheter's darkness varies with its inclination)
-        side_c = side if c0 else side[::-1]
-        side_f = _median_filter_1d(side_c, 5)
-        thr = max(4.0 * sig, 0.35 * float(np.median(side_c[:m])))
-        above = np.nonzero(side_f > thr)[0]
+        # relative to its centre (scale-free: the catheter's darkness varies with inclination)
+        rel = side / np.maximum(depth, 1e-9)
+        rel_f = _median_filter_1d(rel if c0 else rel[::-1], 5)
+        above = np.nonzero(rel_f[: n - 4] > p.catheter_min_ratio)[0]   # the tip's own end profile excluded
         k_split = int(above[-1]) + 1 if len(above) else m // 2    # the last catheter-dark sample
         flip = c1                                 # the catheter end is the base
         k0 = k_split
         has_cath = True
+    elif float(np.median(width)) * mm_per_px > p.wire_max_fwhm_mm:
+        return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
+                             path, float("nan"), score, "only catheter visible (catheter-wide everywhere)", timings)
     else:                                         # no catheter seen: all wire
         has_cath, k0 = False, 0
         flip = _base_is_last(path, w, h, prior_tip_px, 15.0 / mm_per_px)

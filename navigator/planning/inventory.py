@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from navigator.errors import InputError
+from navigator.paths import calibration_file
 
-DEFAULT_INVENTORY = Path(__file__).resolve().parents[2] / "calibration" / "tools.toml"
+DEFAULT_INVENTORY = calibration_file("tools.toml")
 
 
 @dataclass(frozen=True)

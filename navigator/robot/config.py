@@ -8,9 +8,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from navigator.errors import InputError
+from navigator.paths import calibration_file
 from navigator.robot.base import AXES
 
-DEFAULT_PATH = Path(__file__).resolve().parents[2] / "calibration" / "robot.toml"
+DEFAULT_PATH = calibration_file("robot.toml")
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from navigator.errors import InputError
+from navigator.paths import calibration_file
 
-DEFAULT_PATH = Path(__file__).resolve().parents[2] / "calibration" / "twin.toml"
+DEFAULT_PATH = calibration_file("twin.toml")
 SETS = ("perfect", "realistic")
 
 
