@@ -174,22 +174,96 @@ def inside_point(anatomy, p: np.ndarray, depth_mm: float = 1.0) -> np.ndarray:
     return q[0] - depth_mm * S.normals[int(face[0])]
 
 
+def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndarray:
+    """(N-1,) mm: how far each straight segment between consecutive plan nodes leaves the
+    lumen (0: inside; the deepest sample outside the wall otherwise)."""
+    from navigator.geometry import closest_points, contains_points
+    from navigator.planning.planner import context
+
+    S = context(anatomy).S
+    P = np.asarray(points, float)
+    if len(P) < 2:
+        return np.zeros(0)
+    t = np.linspace(0.0, 1.0, samples)[1:-1]
+    seg = (P[:-1, None, :] * (1 - t)[None, :, None] + P[1:, None, :] * t[None, :, None])
+    flat = seg.reshape(-1, 3)
+    inside = np.asarray(contains_points(S, flat), bool)
+    _q, _f, d = closest_points(S, flat)
+    depth = np.where(inside, 0.0, np.asarray(d, float))
+    return depth.reshape(len(P) - 1, -1).max(axis=1)
+
+
+# A plan whose straight segments leave the lumen by more than this is not executed: the
+# tools cannot pass through the wall (the planner's launch check can miss thin walls; e.g.
+# classic RCCA seed 0 launches 13.6 mm through tissue from the LCCA into the RCCA).
+MAX_EXCURSION_MM = 1.0
+PLAN_ATTEMPTS = 6
+
+
 def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
-              max_iterations: int = 60_000):
+              max_iterations: int = 60_000, attempts: int = PLAN_ATTEMPTS):
+    """The planner's plan, re-planned with the next seeds (seed + 7919 i) while a segment of
+    it leaves the lumen by more than MAX_EXCURSION_MM; the last plan tried if none passes
+    (with `success` False). Each tried seed's excursion is in `plan.stats["feasibility"]`."""
     from navigator.planning.planner import PlannerParams, plan
 
-    return plan(anatomy, target, start_point, start_direction,
-                PlannerParams(seed=seed, max_iterations=max_iterations))
+    tried, p = [], None
+    for i in range(max(1, attempts)):
+        s = seed + 7919 * i
+        p = plan(anatomy, target, start_point, start_direction,
+                 PlannerParams(seed=s, max_iterations=max_iterations))
+        if not p.success:
+            tried.append({"seed": s, "success": False})
+            continue
+        ex = path_excursion_mm(anatomy, [n.point for n in p.nodes])
+        worst = float(ex.max()) if len(ex) else 0.0
+        tried.append({"seed": s, "excursion_mm": round(worst, 3),
+                      "segment": int(ex.argmax()) if len(ex) else -1})
+        if worst <= MAX_EXCURSION_MM:
+            break
+    else:
+        if p is not None and p.success:
+            p = replace(p, success=False, reason=f"every plan tried leaves the lumen "
+                        f"by more than {MAX_EXCURSION_MM} mm: {tried}")
+    if p is not None:
+        p = replace(p, stats={**(p.stats or {}), "feasibility": tried})
+    return p
 
 
-def execution_plan(plan, rotation: str, zero_bend_direction) -> dict:
-    """The plan dict the loop executes: its steps' rotations steered or the paper's."""
+def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((N,3) mm, (N,) mm): the lumen centre beside each wall contact point (the contact
+    moved along the inward wall normal by the local radius) and that radius."""
+    from navigator.geometry import closest_points
+    from navigator.planning.planner import context
+
+    P = np.asarray(points, float).reshape(-1, 3)
+    S = context(anatomy).S
+    _q, face, _d = closest_points(S, P)
+    r = node_radii(anatomy, P)
+    r = np.where(np.isfinite(r), r, 0.0)
+    n = S.normals[np.asarray(face, int)]
+    return P - r[:, None] * n, r
+
+
+def execution_plan(plan, rotation: str, zero_bend_direction, anatomy=None) -> dict:
+    """The plan dict the loop executes: its steps' rotations steered or the paper's; with
+    `anatomy`, every node also carries its lumen "centre" and "radius_mm" (the loop's
+    corridor, the steering's path)."""
     from navigator.steering import steered_plan
 
+    d = plan if isinstance(plan, dict) else plan.to_dict()
+    if anatomy is not None:
+        import copy
+
+        d = copy.deepcopy(d)
+        centres, radii = lumen_centres(anatomy, node_points(d))
+        for node, c, r in zip(d["nodes"], centres, radii):
+            node["centre"] = [float(x) for x in c]
+            node["radius_mm"] = float(r)
     if rotation == "steered":
-        return steered_plan(plan, zero_bend_direction)
+        return steered_plan(d, zero_bend_direction)
     if rotation == "paper":
-        return plan.to_dict()
+        return d
     raise InputError(f"rotation {rotation!r}: use 'steered' or 'paper'")
 
 
@@ -232,7 +306,8 @@ class _Sinks:
             self.stage_ms.setdefault(k, []).append(v)
         if truth is not None and loop is not None:
             k = min(node, len(loop.points) - 1)
-            self.true_errors.append(float(np.linalg.norm(truth["guidewire_tip"] - loop.points[k])))
+            contact = loop.contacts[k]  # the paper's metric: against the planned contact node
+            self.true_errors.append(float(np.linalg.norm(truth["guidewire_tip"] - contact)))
             self.last_truth = truth
         self.frames += 1
         if self.writer is not None:
@@ -295,7 +370,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
 
         robot, source = open_robot(cfg.robot), open_source(cfg.source)
         zero_bend = load_twin_params("perfect").zero_bend_direction
-    exec_plan = execution_plan(plan0, cfg.rotation, zero_bend)
+    exec_plan = execution_plan(plan0, cfg.rotation, zero_bend, anatomy)
     writer = logger = None
     loop_ref: list = []
     try:
@@ -340,7 +415,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                 return None
             if not p.success:
                 return None
-            new = execution_plan(p, cfg.rotation, zero_bend)
+            new = execution_plan(p, cfg.rotation, zero_bend, anatomy)
             if writer is not None:
                 writer.append_event({"kind": "plan", "plan_id": loop_ref[0].state.replans + 1,
                                      "plan": new})

@@ -38,7 +38,7 @@ class LoopLimits:
     """Thresholds of the loop (mm, s). Deviations are tip errors in the image plane, mm at
     the isocentre (the paper's tracking-error metric)."""
 
-    correct_mm: float = 1.0        # above: re-issue the remaining steps from the real tip
+    correct_mm: float = 2.0        # along-path lag above this: corrected by insertion
     replan_mm: float = 3.0         # above: replan from the observed tip
     max_deviation_mm: float = 20.0  # above: hold (the tip is lost in the anatomy)
     goal_mm: float | None = None   # tip within this of the goal point is the goal (None: plan's)
@@ -50,13 +50,15 @@ class LoopLimits:
     retract_mm: float = 6.0        # how far behind the last good node a retry pulls back
     max_rotation_step_deg: float = 90.0  # larger rotations are sent as several moves
     max_insertion_step_mm: float = 20.0  # and so are larger insertions
-    radius_fraction: float = 0.8   # sideways tolerance: this fraction of the vessel radius
-                                   # (the plan may hug one wall, the wire the opposite one)
+    radius_fraction: float = 1.0   # sideways tolerance: this fraction of the vessel radius
+    lumen_margin_mm: float = 2.0   # ... plus this (registration error, wire on the far wall)
     max_corrections: int = 200
     max_correction_mm: float = 10.0  # largest insertion change of one correction
     correction_gain: float = 0.6   # fraction of the along-path lag corrected at once
     corrections_per_step: int = 3  # then the loop moves on
     max_steps: int = 400           # commands sent, corrections included
+    min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
+                                   # the robot's travel starts there and it refuses below)
 
     def __post_init__(self) -> None:
         if not 0 < self.correct_mm <= self.replan_mm <= self.max_deviation_mm:
@@ -133,6 +135,23 @@ def node_points(plan) -> np.ndarray:
     return np.array([n["point"] if isinstance(n, dict) else n.point for n in nodes], float)
 
 
+def node_centres(plan) -> np.ndarray:
+    """(N, 3) mm: the lumen centre beside each plan node ("centre" of an execution plan's
+    node, see `navigator.app.lumen_centres`), else the contact point itself. The loop
+    compares the tip with these: the planned contacts hug one wall (the arch's inner side)
+    while the tools may ride the opposite one, in the right vessel all the same."""
+    nodes = plan["nodes"] if isinstance(plan, dict) else plan.nodes
+    return np.array([(n.get("centre") or n["point"]) if isinstance(n, dict) else n.point
+                     for n in nodes], float)
+
+
+def node_radii_of(plan) -> np.ndarray | None:
+    """(N,) mm vessel radius per node when the execution plan carries it ("radius_mm")."""
+    nodes = plan["nodes"] if isinstance(plan, dict) else plan.nodes
+    r = [n.get("radius_mm") if isinstance(n, dict) else None for n in nodes]
+    return None if any(v is None for v in r) else np.asarray(r, float)
+
+
 def plan_steps(plan) -> list[dict]:
     """The plan's steps as dicts with 'absolute' and 'relative' AXES dicts."""
     steps = plan["steps"] if isinstance(plan, dict) else plan.to_dict()["steps"]
@@ -172,24 +191,58 @@ def lateral_px(tip_px: np.ndarray, path_px: np.ndarray) -> float:
     return _closest_on_polyline(np.asarray(tip_px, float), np.asarray(path_px, float))[0]
 
 
+SHORTFALL_WINDOW = 6  # nodes either side of k searched for the tip's place along the path
+
+
 def along_path_shortfall_px(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> float:
-    """How far (px) the tip's image lags behind node k along the projected path."""
+    """How far (px) the tip's image lags behind node k along the projected path, its place
+    searched within SHORTFALL_WINDOW nodes of k (a plan may wander back over itself)."""
     path = np.asarray(path_px, float)
-    _d, s_tip = _closest_on_polyline(np.asarray(tip_px, float), path[:k + 3])
-    s_k = float(np.linalg.norm(np.diff(path[:k + 1], axis=0), axis=1).sum())
+    i0 = max(0, k - SHORTFALL_WINDOW)
+    sub = path[i0:k + SHORTFALL_WINDOW + 1]
+    if len(sub) < 2:
+        return 0.0
+    _d, s_tip = _closest_on_polyline(np.asarray(tip_px, float), sub)
+    s_k = float(np.linalg.norm(np.diff(path[i0:k + 1], axis=0), axis=1).sum())
     return s_k - s_tip
+
+
+def corridor_excess_mm(tip_px: np.ndarray, path_px: np.ndarray, radii_mm: np.ndarray,
+                       mm_per_px: float, limits: "LoopLimits") -> tuple[float, float, float]:
+    """(excess, lateral, tolerance) mm: how far the tip lies outside the corridor of the whole
+    projected route (half width radius_fraction * r + lumen_margin_mm, at least replan_mm,
+    r the vessel radius interpolated along each segment), its distance to the nearest
+    segment and that segment's half width. excess <= 0: the tip is in the route's vessels."""
+    p = np.asarray(tip_px, float)
+    P = np.asarray(path_px, float)
+    r = np.broadcast_to(np.asarray(radii_mm, float), (len(P),))
+    if len(P) == 1:
+        d = float(np.linalg.norm(p - P[0])) * mm_per_px
+        tol = max(limits.replan_mm, limits.radius_fraction * r[0] + limits.lumen_margin_mm)
+        return d - tol, d, tol
+    a, ab = P[:-1], np.diff(P, axis=0)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum((ab ** 2).sum(1), 1e-12), 0, 1)
+    d = np.linalg.norm(a + t[:, None] * ab - p, axis=1) * mm_per_px
+    rad = (1 - t) * r[:-1] + t * r[1:]
+    tol = np.maximum(limits.replan_mm, limits.radius_fraction * rad + limits.lumen_margin_mm)
+    i = int(np.argmin(d - tol))
+    return float(d[i] - tol[i]), float(d[i]), float(tol[i])
 
 
 def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            points: np.ndarray, k: int, mm_per_px: float, limits: LoopLimits,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
-           path_px: np.ndarray | None = None, radius_mm: float = 0.0) -> Decision:
+           path_px: np.ndarray | None = None, radius_mm: float | np.ndarray = 0.0) -> Decision:
     """The loop's decision after executing the step that should bring the tip to node k.
 
-    A tip that is off only along the planned path (behind or ahead, within replan_mm of the
-    projected path `path_px`) is corrected by insertion; one off to the side is retried
-    (retract and rotate) and then replanned. The sideways tolerance is replan_mm or
-    radius_fraction of the vessel radius at node k (`radius_mm`), whichever is larger."""
+    "In the right vessel" is judged in the image against the corridor of the whole planned
+    route (`corridor_excess_mm`; points/path_px are the lumen centres beside the planned
+    contacts, `radius_mm` the vessel radius per node or one for all): the planned contacts
+    hug one wall while the tools may ride the opposite one, and a plan may wander back over
+    itself. A tip in the corridor but behind or ahead of node k by more than correct_mm along
+    the path is corrected by insertion; a tip outside the corridor is retried (retract and
+    rotate) and then replanned; one beyond max_deviation_mm from node k and outside the
+    corridor holds."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
@@ -204,27 +257,30 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     dev = deviation_mm(obs.tip_px, expected_px, mm_per_px)
     if path_px is not None:  # in the image: immune to the depth ambiguity of one view
         short = along_path_shortfall_px(obs.tip_px, path_px, k) * mm_per_px
-    elif obs.tip_mm is not None:
-        short = along_path_shortfall_mm(obs.tip_mm, points, k)
+        excess, side, tol = corridor_excess_mm(obs.tip_px, path_px, radius_mm, mm_per_px,
+                                               limits)
     else:
-        short = 0.0
-    if dev > limits.max_deviation_mm:
+        short = (along_path_shortfall_mm(obs.tip_mm, points, k)
+                 if obs.tip_mm is not None else 0.0)
+        r = float(np.max(np.atleast_1d(radius_mm)))
+        side = dev
+        tol = max(limits.replan_mm, limits.radius_fraction * r + limits.lumen_margin_mm)
+        excess = side - tol
+    if dev > limits.max_deviation_mm and excess > 0:
         return Decision("hold", k, f"tip {dev:.2f} mm from the plan (limit "
-                        f"{limits.max_deviation_mm} mm)", dev, short, stop=DEVIATION)
-    side = dev if path_px is None else lateral_px(obs.tip_px, path_px[:k + 3]) * mm_per_px
-    tol = max(limits.replan_mm, limits.radius_fraction * radius_mm)
-    if side > tol:
+                        f"{limits.max_deviation_mm} mm), {excess:.2f} mm outside the route",
+                        dev, short, stop=DEVIATION)
+    if excess > 0:
         if state.retries < limits.max_retries:
-            return Decision("retry", k, f"tip {side:.2f} mm beside the plan (tolerance "
+            return Decision("retry", k, f"tip {side:.2f} mm beside the route (corridor "
                             f"{tol:.1f} mm): retract and rotate "
                             f"(attempt {state.retries + 1} of {limits.max_retries})", dev, short)
         if state.replans >= limits.max_replans:
-            return Decision("hold", k, f"tip {dev:.2f} mm from the plan after "
+            return Decision("hold", k, f"tip {side:.2f} mm beside the route after "
                             f"{state.replans} replans", dev, short, stop=DEVIATION)
-        return Decision("replan", k, f"tip {side:.2f} mm beside the plan (tolerance "
+        return Decision("replan", k, f"tip {side:.2f} mm beside the route (corridor "
                         f"{tol:.1f} mm)", dev, short)
-    if (dev > limits.correct_mm and abs(short) > 0.5 * limits.correct_mm
-            and state.step_corrections < limits.corrections_per_step):
+    if abs(short) > limits.correct_mm and state.step_corrections < limits.corrections_per_step:
         if state.corrections >= limits.max_corrections:
             return Decision("hold", k, "too many corrections", dev, short, stop=DEVIATION)
         short = float(np.clip(limits.correction_gain * short, -limits.max_correction_mm,
@@ -233,7 +289,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                         dev, short)
     if last_step:
         return Decision("continue", k, "last step done, tip not yet at the goal", dev, short)
-    return Decision("continue", k, f"tip {dev:.2f} mm from the plan", dev, short)
+    return Decision("continue", k, f"tip {dev:.2f} mm from node {k}, in the route's corridor",
+                    dev, short)
 
 
 def target_axes(step: dict, state: LoopState) -> dict:
@@ -300,10 +357,12 @@ class NavigationLoop:
         self.plan = plan
         ex = plan.get("execution", {}) if isinstance(plan, dict) else {}
         self.state.catheter_follows = ex.get("follow_gap_mm") is not None
-        self.points = node_points(plan)
+        self.points = node_centres(plan)
+        self.contacts = node_points(plan)
         self.steps = plan_steps(plan)
         self.points_px = np.asarray(self.project(self.points), float)
-        self.radii = np.asarray(self.node_radius(self.points), float)
+        radii = node_radii_of(plan)
+        self.radii = np.asarray(self.node_radius(self.points) if radii is None else radii, float)
 
     def _counters(self) -> dict:
         """The state a decision depends on besides the observation (for replay)."""
@@ -354,7 +413,13 @@ class NavigationLoop:
         st = self.state
         if arrival is not None:
             self.latencies_ms.append((self.clock() - arrival) * 1e3)
+        axes = dict(axes)
+        for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):  # limits before sending
+            axes[a] = max(axes[a], self.limits.min_insertion_mm)
         prev = st.last_axes or dict.fromkeys(AXES, 0.0)
+        if all(abs(axes[a] - prev[a]) < 1e-6 for a in AXES) and st.last_axes is not None:
+            self._emit("skipped", move_id=move_id, reason="same target as the last move")
+            return
         turn = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_deg"))
         push = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_mm"))
         parts = max(1, int(np.ceil(turn / self.limits.max_rotation_step_deg)),
@@ -396,13 +461,14 @@ class NavigationLoop:
             at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
                          self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
-                         self.points_px, float(self.radii[k]))
+                         self.points_px, self.radii)
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
                        tip_mm=None if obs.tip_mm is None else list(map(float, obs.tip_mm)),
                        expected_px=list(map(float, self.points_px[k])), state=self._counters(),
-                       radius_mm=float(self.radii[k]))
+                       radius_mm=float(self.radii[k]),
+                       clock={"now": now, "last_seen": st.last_seen, "last_frame": st.last_frame})
             if obs.found or dec.kind != "continue":
                 return obs, dec
 
@@ -424,7 +490,7 @@ class NavigationLoop:
             if st.step > st.trouble_step and dec.kind == "continue":
                 st.retries = 0
             if dec.kind == "continue":
-                if obs.found and dec.deviation_mm <= lim.correct_mm:
+                if obs.found:  # in the route's corridor (else the decision is no continue)
                     st.good_step = st.step
                 st.step += 1
                 st.step_corrections = 0

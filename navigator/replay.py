@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from navigator.errors import InputError
-from navigator.loop import LoopLimits, LoopState, Observation, decide, node_points
+from navigator.loop import (LoopLimits, LoopState, Observation, decide, node_centres,
+                            node_radii_of)
 
 
 def _limits(session: dict) -> LoopLimits:
@@ -79,16 +80,23 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
             for key, val in (ev.get("state") or {}).items():
                 setattr(state, key, int(val))
             k = int(want["step"])
-            pts = node_points(plans.get(frame_plan.get(obs.frame_index, 0), plans[0]))
+            plan = plans.get(frame_plan.get(obs.frame_index, 0), plans[0])
+            pts = node_centres(plan)
+            radii = node_radii_of(plan)
             k = min(k, len(pts) - 1)
             exp_px = np.asarray(ev.get("expected_px") or registration.project(carm, pts[k][None])[0])
             goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px))
             if ev.get("observable") is False:
                 agree += want["kind"] == "continue"
                 continue
-            got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, obs.timestamp,
+            now = obs.timestamp
+            clk = ev.get("clock")
+            if clk:  # the loop's own clock readings: the lost-tip / no-frame timers replay exactly
+                now, state.last_seen, state.last_frame = (clk["now"], clk["last_seen"],
+                                                          clk["last_frame"])
+            got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
                          goal, k == len(pts) - 1, registration.project(carm, pts),
-                         float(ev.get("radius_mm", 0.0)))
+                         float(ev.get("radius_mm", 0.0)) if radii is None else radii)
             if got.kind == want["kind"]:
                 agree += 1
             else:

@@ -28,7 +28,7 @@ from copy import deepcopy
 
 import numpy as np
 
-from navigator.loop import node_points, plan_steps
+from navigator.loop import node_centres, plan_steps
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -108,7 +108,8 @@ def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
     catheter insertions)."""
     d = plan if isinstance(plan, dict) else plan.to_dict()
     d = deepcopy(d)
-    pts = node_points(d)
+    pts = node_centres(d)  # the lumen centres when the plan carries them: smoother than the
+    # contacts, which zigzag over the wall triangles
     start = np.asarray(d.get("start_point") or pts[0], float)
     direction = np.asarray(d.get("start_direction") or (pts[1] - pts[0]), float)
     T, U = bishop_frames(pts, start, direction, np.asarray(zero_bend_direction, float))

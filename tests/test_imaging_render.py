@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from navigator.anatomy.shapes import straight_tube
 from navigator.imaging import scenes
 from navigator.imaging.carm import load_carm
 from navigator.imaging.render import FluoroRenderer, path_length_image, render_frame, split_opaque_tip

@@ -193,6 +193,7 @@ def _read_toml(path: str | Path | None) -> dict:
         with open(p, "rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise InputError(f"C-arm calibration file {p} not found; pass --carm PATH or restore calibration/carm.toml") from None
+        raise InputError(f"C-arm calibration file {p} not found; pass --carm PATH or restore "
+                         "calibration/carm.toml") from None
     except tomllib.TOMLDecodeError as err:
         raise InputError(f"{p}: not valid TOML ({err}); fix the file") from None

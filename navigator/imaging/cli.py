@@ -62,14 +62,15 @@ def segment_cmd(
     inputs: list[str] = typer.Argument(..., help="Image files (PNG/TIFF/JPEG, 8/16 bit, grey or colour) "
                                                  "or frame sources (video:PATH, images:DIR, dicom:PATH, sim:classic)."),
     mm_per_px: float = typer.Option(None, "--mm-per-px", help="Pixel size at the anatomy (mm); default: the "
-                                                              "source's (DICOM) or the default rig's, scaled to the width."),
+                                                              "source's (DICOM) or the default rig's, scaled "
+                                                              "to the width."),
     as_json: bool = typer.Option(False, "--json", help="One JSON object per image or frame."),
-    overlay: Path = typer.Option(None, "--overlay", help="Write each frame with the result drawn into this folder."),
+    overlay: Path = typer.Option(None, "--overlay", help="Write each frame with the result drawn into this "
+                                                         "folder."),
     max_frames: int = typer.Option(None, "--max-frames", min=1, help="Stop each source after this many frames."),
 ) -> None:
     """Find the guidewire: per image or frame, found or not, the tip pixel and the centerline."""
     import cv2
-    import numpy as np
 
     from navigator.imaging.segment import default_mm_per_px, segment_wire
 

@@ -10,16 +10,20 @@ Classical pipeline (budget: a few ms per 1024 x 1024 frame, one core):
 3. hysteresis threshold, connected components, the strongest long component is the tool
    (wire, possibly inside a catheter);
 4. skeleton + longest geodesic path (numba BFS) -> ordered pixels;
-5. on the full-resolution image: lateral profiles along the path give a sub-pixel
-   centreline and the tool width; the wide part is the catheter, the thin part beyond it is
-   the wire (no thin part -> "not found"); the tip is the end away from the catheter,
-   refined to sub-pixel by the half-contrast crossing along the wire axis.
+5. on the full-resolution image: lateral profiles along the path (background: a quadratic
+   fitted to their outer parts, so a contrast-filled vessel's own profile cancels) give a
+   sub-pixel centreline, the FWHM, and the relative darkness at 0.58 mm beside the path
+   (inside any catheter >= 4 F, beyond a thin wire): a path end still dark there (t-test
+   against the profile noise, and >= 18 % of the centre darkness, and not thinner than the
+   other end) is the catheter; both ends catheter, or a catheter-wide path -> "not found";
+   the wire runs from the last catheter-dark sample to the other end, whose tip is refined
+   to sub-pixel by the half-contrast crossing along the wire axis. Without a catheter the
+   base is the end entering from the image border, else the end away from the prior tip.
 Pixels are (col, row) of the input image.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -42,9 +46,9 @@ class SegmentParams:
     min_length_mm: float = 4.0      # shortest tool component accepted
     min_wire_mm: float = 1.5        # shortest visible wire beyond the catheter
     catheter_probe_mm: float = 0.58 # lateral probe: beyond a 0.038" wire's radius, inside a 4 F catheter
-    catheter_ratio: float = 0.2     # darkness at the probe / at the centre above this: catheter
     wire_max_fwhm_mm: float = 1.05  # a path this wide (FWHM) everywhere is a catheter (0.038" < 1 mm)
     catheter_min_ratio: float = 0.18  # ... and at least this fraction of the centre darkness
+    thin_end_ratio: float = 0.85    # an end this much thinner (FWHM) than the other is wire
     catheter_step_t: float = 6.0    # t statistic of the catheter's darkness beside the path
     trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
     catheter_max_mm: float = 2.4    # widest catheter expected (7 F): the background lies beyond
@@ -319,24 +323,6 @@ def _base_is_last(path: np.ndarray, w: int, h: int, prior_tip_px, near_px: float
     return b1 < b0
 
 
-def _change_point(v: np.ndarray, m: int):
-    """(k, low mean, high mean, high_first) of the best two-segment constant fit of v with
-    segments of at least m samples; k None when v is too short."""
-    n = len(v)
-    if n < 2 * m:
-        return None, 0.0, 0.0, True
-    c1 = np.cumsum(v)
-    c2 = np.cumsum(v * v)
-    k = np.arange(m, n - m + 1)
-    s1a, s2a = c1[k - 1], c2[k - 1]
-    s1b, s2b = c1[-1] - s1a, c2[-1] - s2a
-    sse = (s2a - s1a ** 2 / k) + (s2b - s1b ** 2 / (n - k))
-    i = int(np.argmin(sse))
-    kk = int(k[i])
-    ma, mb = float(s1a[i] / kk), float(s1b[i] / (n - kk))
-    return kk, min(ma, mb), max(ma, mb), ma >= mb
-
-
 def _median_filter_1d(v: np.ndarray, k: int) -> np.ndarray:
     if len(v) < 3:
         return v
@@ -410,7 +396,8 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
         path_rc = _longest_path(skel)
         if len(path_rc) < 2:
             break
-        ends = [(int(path_rc[0, 1] + x0), int(path_rc[0, 0] + y0)), (int(path_rc[-1, 1] + x0), int(path_rc[-1, 0] + y0))]
+        ends = [(int(path_rc[0, 1] + x0), int(path_rc[0, 0] + y0)),
+                (int(path_rc[-1, 1] + x0), int(path_rc[-1, 0] + y0))]
         if not _link_near(comp_full, box, lab, stats, z, ends, merged, p):
             break
     mean_z = float(z[sl][comp].mean())
@@ -529,7 +516,14 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
                 and sv.mean() > p.catheter_min_ratio * float(np.median(dv)))
 
     e = 4 if n > 2 * m + 8 else 0           # skip the end samples (a tip's own end profile)
-    c0, c1 = cath_end(slice(e, e + m)), cath_end(slice(n - m - e, n - e))
+    s0, s1 = slice(e, e + m), slice(n - m - e, n - e)
+    c0, c1 = cath_end(s0), cath_end(s1)
+    # a catheter end is never thinner than the wire end: the thinner end is wire
+    w0, w1 = float(np.median(width[s0])), float(np.median(width[s1]))
+    if c0 and w0 < p.thin_end_ratio * w1:
+        c0 = False
+    if c1 and w1 < p.thin_end_ratio * w0:
+        c1 = False
     if c0 and c1:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
                              path, float("nan"), score, "only catheter visible (both ends are catheter)", timings)
