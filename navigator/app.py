@@ -114,20 +114,38 @@ def simulated_registration(anatomy, carm, error_mm: float, seed: int):
     return register_from_pixels(carm, anatomy, pixels), pixels
 
 
+def goal_samples(anatomy, target: str, per_face: int = 4) -> np.ndarray:
+    """(M, 3) mm points covering the target's goal region (the wall faces of
+    `regions.goal_faces`, as the planner and the ground truth use it): a barycentric grid of
+    `per_face` steps on each face (the phantoms' faces are long slivers along the vessels)."""
+    from navigator.planning.planner import context
+
+    ctx = context(anatomy)
+    goal, _avoid = ctx.masks_for(anatomy, target.upper(), None)
+    tri = ctx.S.tri[goal]
+    w = [(i / per_face, j / per_face) for i in range(per_face + 1)
+         for j in range(per_face + 1 - i)]
+    W = np.array([(a, b, 1.0 - a - b) for a, b in w])
+    return np.einsum("mk,fkd->fmd", W, tri).reshape(-1, 3)
+
+
 def goal_checker(anatomy, target: str, registration, carm):
-    """at_goal(tip_mm, tip_px): the tip's projection lies within the goal band of the
-    target's distal landmark (the local vessel radius, mm at the isocentre)."""
+    """at_goal(tip_mm, tip_px): the tip's image lies within max(1.5 mm, half the local
+    vessel radius) (mm at the isocentre) of the projected goal region."""
+    from navigator.anatomy.model import canonical_label
     from navigator.anatomy.regions import local_radius
 
-    from navigator.anatomy.model import canonical_label
     key = canonical_label(target) or target
-    p = anatomy.landmarks[key][-1]
-    r = float(local_radius(anatomy, p))
-    goal_px = registration.project(carm, p[None])[0]
+    r = float(local_radius(anatomy, anatomy.landmarks[key][-1]))
+    tol = max(1.5, 0.5 * r) if math.isfinite(r) else 1.5
+    goal_px = registration.project(carm, goal_samples(anatomy, key))
     mmpp = float(carm.mm_per_px_at_isocentre)
 
     def at_goal(tip_mm, tip_px) -> bool:
-        return tip_px is not None and float(np.linalg.norm(np.asarray(tip_px) - goal_px)) * mmpp <= r
+        if tip_px is None:
+            return False
+        d = np.linalg.norm(goal_px - np.asarray(tip_px, float), axis=1).min() * mmpp
+        return bool(d <= tol)
 
     return at_goal
 
@@ -197,17 +215,20 @@ def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndar
 # tools cannot pass through the wall (the planner's launch check can miss thin walls; e.g.
 # classic RCCA seed 0 launches 13.6 mm through tissue from the LCCA into the RCCA).
 MAX_EXCURSION_MM = 1.0
-PLAN_ATTEMPTS = 6
+PLAN_ATTEMPTS = 4
 
 
 def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
               max_iterations: int = 60_000, attempts: int = PLAN_ATTEMPTS):
-    """The planner's plan, re-planned with the next seeds (seed + 7919 i) while a segment of
-    it leaves the lumen by more than MAX_EXCURSION_MM; the last plan tried if none passes
-    (with `success` False). Each tried seed's excursion is in `plan.stats["feasibility"]`."""
+    """The shortest of the planner's plans for seeds seed + 7919 i (i < attempts) whose
+    segments stay inside the lumen (within MAX_EXCURSION_MM): RRT paths wander, and a rod
+    pushed from the groin follows the shortest route far better than a detour over the
+    arch's walls. If none passes, the least bad one with `success` False. Every tried seed
+    (excursion, length) is in `plan.stats["feasibility"]`."""
     from navigator.planning.planner import PlannerParams, plan
 
-    tried, p = [], None
+    tried, best, worst_ok = [], None, None    # best: (length, plan); worst_ok: (excursion, plan)
+    p = None
     for i in range(max(1, attempts)):
         s = seed + 7919 * i
         p = plan(anatomy, target, start_point, start_direction,
@@ -217,17 +238,20 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
             continue
         ex = path_excursion_mm(anatomy, [n.point for n in p.nodes])
         worst = float(ex.max()) if len(ex) else 0.0
-        tried.append({"seed": s, "excursion_mm": round(worst, 3),
+        length = float(p.path_length_mm)
+        tried.append({"seed": s, "excursion_mm": round(worst, 3), "length_mm": round(length, 1),
                       "segment": int(ex.argmax()) if len(ex) else -1})
         if worst <= MAX_EXCURSION_MM:
-            break
-    else:
-        if p is not None and p.success:
-            p = replace(p, success=False, reason=f"every plan tried leaves the lumen "
-                        f"by more than {MAX_EXCURSION_MM} mm: {tried}")
-    if p is not None:
-        p = replace(p, stats={**(p.stats or {}), "feasibility": tried})
-    return p
+            if best is None or length < best[0]:
+                best = (length, p)
+        elif worst_ok is None or worst < worst_ok[0]:
+            worst_ok = (worst, p)
+    if best is not None:
+        p = best[1]
+    elif worst_ok is not None:
+        p = replace(worst_ok[1], success=False, reason=f"every plan tried leaves the lumen "
+                    f"by more than {MAX_EXCURSION_MM} mm: {tried}")
+    return replace(p, stats={**(p.stats or {}), "feasibility": tried})
 
 
 def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -241,6 +265,10 @@ def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     _q, face, _d = closest_points(S, P)
     r = node_radii(anatomy, P)
     r = np.where(np.isfinite(r), r, 0.0)
+    # a contact at a branch ostium measures its chord into the branch: cap each radius by
+    # the median of its neighbours' (+-3 nodes)
+    med = np.array([np.median(r[max(0, i - 3):i + 4]) for i in range(len(r))])
+    r = np.minimum(r, med)
     n = S.normals[np.asarray(face, int)]
     return P - r[:, None] * n, r
 
@@ -261,10 +289,50 @@ def execution_plan(plan, rotation: str, zero_bend_direction, anatomy=None) -> di
             node["centre"] = [float(x) for x in c]
             node["radius_mm"] = float(r)
     if rotation == "steered":
-        return steered_plan(d, zero_bend_direction)
-    if rotation == "paper":
+        d = steered_plan(d, zero_bend_direction)
+    elif rotation != "paper":
+        raise InputError(f"rotation {rotation!r}: use 'steered' or 'paper'")
+    if anatomy is not None and d.get("target"):
+        d = with_approach(d, anatomy)
+    return d
+
+
+def with_approach(d: dict, anatomy, step_mm: float = 3.0) -> dict:
+    """The plan with "approach" nodes and steps appended from its last lumen centre on to the
+    target's distal landmark (both tools inserted further, roll unchanged), when that is
+    more than `step_mm` on and the straight way there stays in the lumen: the planner stops
+    at the first goal face, which on a coarse mesh can lie far short of the goal region the
+    loop must see the tip in."""
+    from navigator.anatomy.model import canonical_label
+    from navigator.anatomy.regions import local_radius
+
+    key = canonical_label(d["target"]) or d["target"]
+    if key not in anatomy.landmarks or not d["steps"]:
         return d
-    raise InputError(f"rotation {rotation!r}: use 'steered' or 'paper'")
+    goal = np.asarray(anatomy.landmarks[key][-1], float)
+    last = np.asarray(d["nodes"][-1].get("centre") or d["nodes"][-1]["point"], float)
+    dist = float(np.linalg.norm(goal - last))
+    if dist <= step_mm or path_excursion_mm(anatomy, [last, goal]).max() > MAX_EXCURSION_MM:
+        return d
+    n = int(math.ceil(dist / step_mm))
+    r = float(local_radius(anatomy, goal))
+    r = r if math.isfinite(r) else float(d["nodes"][-1].get("radius_mm", 0.0))
+    base = dict(d["steps"][-1]["absolute"])
+    follows = (d.get("execution") or {}).get("follow_gap_mm") is not None
+    prev = dict(base)
+    for i in range(1, n + 1):
+        p = last + (goal - last) * i / n
+        d["nodes"].append({"point": [float(x) for x in p], "centre": [float(x) for x in p],
+                           "radius_mm": r, "normal": [0.0, 0.0, 0.0], "face": -1,
+                           "primitive": "approach"})
+        ab = dict(base)
+        ab["guidewire_insertion_mm"] = base["guidewire_insertion_mm"] + dist * i / n
+        if follows:
+            ab["catheter_insertion_mm"] = base["catheter_insertion_mm"] + dist * i / n
+        d["steps"].append({"index": len(d["steps"]), "primitive": "approach", "absolute": ab,
+                           "relative": {a: ab[a] - prev[a] for a in ab}})
+        prev = ab
+    return d
 
 
 class _Sinks:

@@ -39,15 +39,19 @@ class LoopLimits:
     the isocentre (the paper's tracking-error metric)."""
 
     correct_mm: float = 2.0        # along-path lag above this: corrected by insertion
+    skip_mm: float = 4.0           # tip this far ahead: the steps resume from its node
     replan_mm: float = 3.0         # above: replan from the observed tip
-    max_deviation_mm: float = 20.0  # above: hold (the tip is lost in the anatomy)
+    max_deviation_mm: float = 20.0  # this far outside the route's corridor: hold (lost)
     goal_mm: float | None = None   # tip within this of the goal point is the goal (None: plan's)
     tip_lost_s: float = 1.5        # tip not seen this long: hold
     no_frame_s: float = 2.0        # no frame this long: hold
     move_timeout_s: float = 30.0
     max_replans: int = 5
-    max_retries: int = 6           # retract-and-rotate attempts at one trouble spot
-    retract_mm: float = 6.0        # how far behind the last good node a retry pulls back
+    max_retries: int = 9           # retract-and-rotate attempts at one trouble spot
+    retract_mm: float = 15.0       # how far behind the last good node a retry pulls back
+                                   # both tools (out of the wrong branch's ostium)
+    retract_step_mm: float = 5.0   # then further, this much at a time, while the tip is
+    retract_max_mm: float = 40.0   # seen outside the route (at most this much further)
     max_rotation_step_deg: float = 90.0  # larger rotations are sent as several moves
     max_insertion_step_mm: float = 20.0  # and so are larger insertions
     radius_fraction: float = 1.0   # sideways tolerance: this fraction of the vessel radius
@@ -55,7 +59,8 @@ class LoopLimits:
     max_corrections: int = 200
     max_correction_mm: float = 10.0  # largest insertion change of one correction
     correction_gain: float = 0.6   # fraction of the along-path lag corrected at once
-    corrections_per_step: int = 3  # then the loop moves on
+    corrections_per_step: int = 1  # then the loop moves on (a lag that one correction does
+                                   # not remove is the route's length, not slip)
     max_steps: int = 400           # commands sent, corrections included
     min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
                                    # the robot's travel starts there and it refuses below)
@@ -89,6 +94,7 @@ class Decision:
     deviation_mm: float = float("nan")
     shortfall_mm: float = 0.0      # along-path lag of the tip behind the plan (+: behind)
     stop: str = ""                 # a STOP_REASONS entry when kind is goal or hold
+    node: int = -1                 # skip: the node the tip has reached
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,13 +116,15 @@ class LoopState:
     good_step: int = -1            # last step after which the tip was on the plan
     retries: int = 0               # retract-and-rotate attempts at the current trouble spot
     trouble_step: int = -1         # the step where the tip left the plan
-    roll_offset_deg: float = 0.0   # added to the guidewire roll since the last retry
+    roll_offset_deg: float = 0.0   # added to both rolls: what the roll search found
+    search_base_deg: float = 0.0   # the roll offset that failed at the current trouble spot
     last_axes: dict | None = None  # the last target sent
     catheter_follows: bool = False # corrections move the catheter with the wire
 
 
-# roll offsets (deg) tried one after the other when the tip leaves the plan
-RETRY_ROLLS_DEG = (45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
+# roll offsets (deg, both tools, from the roll that failed) tried one after the other when
+# the tip leaves the route: nearest first, then the whole turn
+RETRY_ROLLS_DEG = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 
 
 class Observer(Protocol):
@@ -207,6 +215,19 @@ def along_path_shortfall_px(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> 
     return s_k - s_tip
 
 
+def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
+    """The node (index) the tip's image has reached: the last node at or behind the tip's
+    place along the projected path, searched from k - 1 to k + SHORTFALL_WINDOW."""
+    path = np.asarray(path_px, float)
+    i0 = max(0, k - 1)
+    sub = path[i0:k + SHORTFALL_WINDOW + 1]
+    if len(sub) < 2:
+        return k
+    _d, s_tip = _closest_on_polyline(np.asarray(tip_px, float), sub)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(sub, axis=0), axis=1))])
+    return i0 + int(np.searchsorted(s, s_tip + 1e-9, side="right")) - 1
+
+
 def corridor_excess_mm(tip_px: np.ndarray, path_px: np.ndarray, radii_mm: np.ndarray,
                        mm_per_px: float, limits: "LoopLimits") -> tuple[float, float, float]:
     """(excess, lateral, tolerance) mm: how far the tip lies outside the corridor of the whole
@@ -241,8 +262,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     hug one wall while the tools may ride the opposite one, and a plan may wander back over
     itself. A tip in the corridor but behind or ahead of node k by more than correct_mm along
     the path is corrected by insertion; a tip outside the corridor is retried (retract and
-    rotate) and then replanned; one beyond max_deviation_mm from node k and outside the
-    corridor holds."""
+    rotate) and then replanned; one more than max_deviation_mm outside the corridor holds."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
@@ -266,9 +286,9 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         side = dev
         tol = max(limits.replan_mm, limits.radius_fraction * r + limits.lumen_margin_mm)
         excess = side - tol
-    if dev > limits.max_deviation_mm and excess > 0:
-        return Decision("hold", k, f"tip {dev:.2f} mm from the plan (limit "
-                        f"{limits.max_deviation_mm} mm), {excess:.2f} mm outside the route",
+    if excess > limits.max_deviation_mm:
+        return Decision("hold", k, f"tip {excess:.2f} mm outside the route's corridor (limit "
+                        f"{limits.max_deviation_mm} mm; {dev:.2f} mm from node {k})",
                         dev, short, stop=DEVIATION)
     if excess > 0:
         if state.retries < limits.max_retries:
@@ -280,7 +300,14 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                             f"{state.replans} replans", dev, short, stop=DEVIATION)
         return Decision("replan", k, f"tip {side:.2f} mm beside the route (corridor "
                         f"{tol:.1f} mm)", dev, short)
-    if abs(short) > limits.correct_mm and state.step_corrections < limits.corrections_per_step:
+    # a tip ahead is never pulled back (that loses the gained route): when it has passed
+    # later nodes, the remaining steps are re-issued from there (skip)
+    if short < -limits.skip_mm and path_px is not None and not last_step:
+        j = node_reached(obs.tip_px, path_px, k)
+        if j > k:
+            return Decision("skip", k, f"tip {-short:.2f} mm ahead of node {k} along the path: "
+                            f"continue from node {j}", dev, short, node=j)
+    if short > limits.correct_mm and state.step_corrections < limits.corrections_per_step:
         if state.corrections >= limits.max_corrections:
             return Decision("hold", k, "too many corrections", dev, short, stop=DEVIATION)
         short = float(np.clip(limits.correction_gain * short, -limits.max_correction_mm,
@@ -496,6 +523,8 @@ class NavigationLoop:
                 st.step_corrections = 0
             elif dec.kind == "retry":
                 self._retry(axes)
+            elif dec.kind == "skip":
+                self._skip_to(dec.node)
             elif dec.kind == "correct":
                 st.corrections += 1
                 st.step_corrections += 1
@@ -505,25 +534,89 @@ class NavigationLoop:
                     return PLAN_FAILED, "replanning from the observed tip found no path"
 
     def _retry(self, axes: dict) -> None:
-        """Pull the wire back behind the last good node, turn it by the next roll offset,
-        and execute again from there."""
-        st = self.state
+        """Closed-loop roll search: pull both tools back `retract_mm` behind where the tip was
+        last in the route (out of the wrong branch's ostium), turn both by the next offset of
+        RETRY_ROLLS_DEG from the roll that failed, and advance again step by step, observing
+        after each: the first roll whose tip stays in the route past the trouble step is kept
+        (the retries count restarts there)."""
+        st, lim = self.state, self.limits
+        if st.retries == 0:
+            st.search_base_deg = st.roll_offset_deg
         st.trouble_step = max(st.trouble_step, st.step)
-        st.roll_offset_deg = RETRY_ROLLS_DEG[st.retries % len(RETRY_ROLLS_DEG)]
+        st.roll_offset_deg = st.search_base_deg + RETRY_ROLLS_DEG[st.retries % len(RETRY_ROLLS_DEG)]
         st.retries += 1
         g = st.good_step
         back = target_axes(self.steps[g], st) if g >= 0 else dict(axes)
-        back["guidewire_insertion_mm"] = max(
-            back["guidewire_insertion_mm"] - self.limits.retract_mm,
-            back["catheter_insertion_mm"] + 0.0)
-        if g < 0:
-            back["guidewire_rotation_deg"] = st.base["guidewire_rotation_deg"] + st.roll_offset_deg
-            if st.catheter_follows:
-                back["catheter_rotation_deg"] = st.base["catheter_rotation_deg"] + st.roll_offset_deg
+        floor = lim.min_insertion_mm
+        back["guidewire_insertion_mm"] = max(back["guidewire_insertion_mm"] - lim.retract_mm, floor)
+        if st.catheter_follows:
+            back["catheter_insertion_mm"] = max(back["catheter_insertion_mm"] - lim.retract_mm,
+                                                st.base["catheter_insertion_mm"], floor)
+        back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],
+                                            back["guidewire_insertion_mm"])
+        prev = st.last_axes or axes
+        for a in ("guidewire_rotation_deg", "catheter_rotation_deg"):
+            back[a] = prev[a]
         self._emit("retry", attempt=st.retries, roll_offset_deg=st.roll_offset_deg,
-                   back_to_step=g)
-        self._command(back, f"plan{st.replans}-retry{st.retries}-c{st.commands}", None)
-        st.step = g + 1
+                   back_to_step=g, retract_mm=lim.retract_mm)
+        self._command(back, f"plan{st.replans}-retry{st.retries}-back-c{st.commands}", None)
+        back = self._retract_into_route(back)
+        turned = dict(back)  # then turn where the tools are free to turn
+        j = g if g >= 0 else st.step
+        ref = target_axes(self.steps[max(j, 0)], st)
+        turned["guidewire_rotation_deg"] = ref["guidewire_rotation_deg"]
+        if st.catheter_follows:
+            turned["catheter_rotation_deg"] = ref["catheter_rotation_deg"]
+        self._command(turned, f"plan{st.replans}-retry{st.retries}-turn-c{st.commands}", None)
+        # re-advance from the first step beyond the retracted insertion, observing each
+        ins = [target_axes(s, st)["guidewire_insertion_mm"] for s in self.steps]
+        nxt = next((i for i, v in enumerate(ins) if v > back["guidewire_insertion_mm"] + 0.5),
+                   g + 1)
+        st.step = min(max(nxt, 0), g + 1) if g >= 0 else max(nxt, 0)
+        st.step_corrections = 0
+
+    def _skip_to(self, j: int) -> None:
+        """The tip has reached node j ahead of the plan: resume with the step to node j + 1,
+        its insertion taken from where the wire is now (the offset absorbs the difference)."""
+        st = self.state
+        j = int(min(j, len(self.steps) - 1))
+        plan_at_j = float(self.steps[j - 1]["absolute"]["guidewire_insertion_mm"]) if j > 0 else 0.0
+        now_ins = (st.last_axes or {}).get("guidewire_insertion_mm", 0.0)
+        st.insertion_offset_mm = now_ins - st.base["guidewire_insertion_mm"] - plan_at_j
+        st.step = j
+        st.step_corrections = 0
+        st.good_step = j - 1
+        self._emit("skip", to_node=j, insertion_offset_mm=st.insertion_offset_mm)
+
+    def _retract_into_route(self, back: dict) -> dict:
+        """Keep pulling both tools back by `retract_step_mm` while the observed tip is still
+        outside the route's corridor (a tip left in a wrong branch's ostium turns into it
+        again), at most `retract_max_mm` more; stops at the start or when the tip is not
+        seen. Every look is logged ("retract_check") with its inputs."""
+        st, lim = self.state, self.limits
+        extra = 0.0
+        while extra < lim.retract_max_mm:
+            obs = self.observer.observe(after=self.clock())
+            if not obs.found or obs.tip_px is None:
+                break
+            excess, side, tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
+                                                   self.mm_per_px, lim)
+            self._emit("retract_check", frame_index=obs.frame_index,
+                       tip_px=list(map(float, obs.tip_px)), excess_mm=excess,
+                       corridor_mm=tol, extra_mm=extra)
+            if excess <= 0 or back["guidewire_insertion_mm"] <= lim.min_insertion_mm:
+                break
+            nxt = dict(back)
+            for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):
+                if a == "guidewire_insertion_mm" or st.catheter_follows:
+                    nxt[a] = max(back[a] - lim.retract_step_mm, lim.min_insertion_mm)
+            nxt["catheter_insertion_mm"] = min(nxt["catheter_insertion_mm"],
+                                               nxt["guidewire_insertion_mm"])
+            extra += lim.retract_step_mm
+            self._command(nxt, f"plan{st.replans}-retry{st.retries}-back{int(extra)}"
+                          f"-c{st.commands}", None)
+            back = nxt
+        return back
 
     def _replan(self, obs: Observation, axes: dict) -> bool:
         """Plan again from the observed tip; the new plan's steps start at the current axes."""

@@ -38,10 +38,14 @@ def run_cmd(
     twin: str = typer.Option("realistic", "--twin", help="Twin losses: realistic or perfect."),
     open_loop: bool = typer.Option(False, "--open-loop", help="Execute the plan without feedback (the paper's way)."),
     rotation: str = typer.Option("steered", "--rotation", help="steered or paper (eq. wire_rotation)."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Hold after this many commands."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Navigate to a target: plan, register, then command, observe and correct until the goal."""
+    from dataclasses import replace
+
     from navigator.app import RunConfig, run_navigation
+    from navigator.loop import LoopLimits
     from navigator.twin.rig import TwinSettings
 
     if rrd is not None and connect is not None:
@@ -49,6 +53,8 @@ def run_cmd(
     cfg = RunConfig(anatomy=anatomy, faces=faces, target=target, source=source, robot=robot,
                     record=record, rrd=rrd, connect=connect, landmarks=landmarks, seed=seed,
                     twin=TwinSettings(losses=twin), closed_loop=not open_loop, rotation=rotation)
+    if max_steps is not None:
+        cfg = replace(cfg, limits=replace(cfg.limits, max_steps=max_steps))
     res = run_navigation(cfg, progress=None if as_json else typer.echo)
     s = res.summary()
     if as_json:

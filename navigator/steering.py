@@ -1,4 +1,10 @@
-"""Steered execution: the roll of each pre-bent tool that points its bent tip along the plan.
+"""Steered execution: the catheter backing the wire, and the roll of the pre-bent tools.
+
+Default ("hold" roll policy): the roll is not predicted at all. Both tools keep the roll
+they were loaded with and the closed loop (`navigator.loop.NavigationLoop._retry`) searches
+the roll by observation when the tip leaves the planned route: retract, turn, advance, look.
+The model below ("model" policy) is kept for comparison; on the twin it does worse than not
+turning (see `steered_plan`).
 
 The paper's eq. (wire_rotation) gives phi_g = arctan(t_g . n / |t_g x n|), the angle of
 incidence of the wire on the wall at q_new: it does not say about which way the bent tip
@@ -101,11 +107,24 @@ def steering_rolls_deg(points: np.ndarray, T: np.ndarray, U: np.ndarray,
     return rolls
 
 
+ROLL_POLICIES = ("hold", "model")
+
+
 def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
-                 follow_gap_mm: float | None = 10.0) -> dict:
-    """A copy of the plan (dict) whose steps roll both tools so the bent tips point along
-    the path, with the catheter following the wire `follow_gap_mm` behind (None: the plan's
-    catheter insertions)."""
+                 follow_gap_mm: float | None = 15.0, roll_policy: str = "hold") -> dict:
+    """A copy of the plan (dict) with the catheter following the wire `follow_gap_mm` behind
+    (None: the plan's catheter insertions) and both tools' rolls set by `roll_policy`:
+
+    - "hold" (default): the roll stays at 0 (the tools as loaded) in every step; the closed
+      loop turns it only when it sees the tip leave the route (`NavigationLoop`'s roll
+      search). Measured on the perfect twin, open loop, the 6 phantom/target plans: the held
+      roll reaches 3 of 6 goals, "model" 0 of 6 (its rolls swing 100-180 deg between 3 mm
+      steps on the arch, and each swing of the stiff angled catheter throws the wire into
+      another branch).
+    - "model": the Bishop-frame roll that bends the tips towards the path's next turn
+      (`steering_rolls_deg`), kept for comparison."""
+    if roll_policy not in ROLL_POLICIES:
+        raise ValueError(f"roll_policy {roll_policy!r}: use one of {ROLL_POLICIES}")
     d = plan if isinstance(plan, dict) else plan.to_dict()
     d = deepcopy(d)
     pts = node_centres(d)  # the lumen centres when the plan carries them: smoother than the
@@ -113,7 +132,8 @@ def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
     start = np.asarray(d.get("start_point") or pts[0], float)
     direction = np.asarray(d.get("start_direction") or (pts[1] - pts[0]), float)
     T, U = bishop_frames(pts, start, direction, np.asarray(zero_bend_direction, float))
-    rolls = steering_rolls_deg(pts, T, U, lookahead_mm)
+    rolls = (steering_rolls_deg(pts, T, U, lookahead_mm) if roll_policy == "model"
+             else np.zeros(len(pts)))
     steps = plan_steps(d)
     cath = 0.0
     for i, step in enumerate(steps):
@@ -130,7 +150,8 @@ def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
         before = steps[i - 1]["absolute"] if i else dict.fromkeys(prev_abs, 0.0)
         step["relative"] = {a: step["absolute"][a] - before[a] for a in step["absolute"]}
     d["steps"] = steps
-    d["execution"] = {"rotation": "steered", "lookahead_mm": lookahead_mm,
+    d["execution"] = {"rotation": "steered", "roll_policy": roll_policy,
+                      "lookahead_mm": lookahead_mm,
                       "follow_gap_mm": follow_gap_mm,
                       "zero_bend_direction": [float(x) for x in zero_bend_direction]}
     return d

@@ -101,7 +101,7 @@ def test_perfect_execution_reaches_goal_without_corrections_and_no_motion_repeat
 def test_insertion_slip_is_corrected_by_extra_insertion_and_reaches_goal():
     clock, robot = Clock(), FakeRobot()
     out = make_loop(robot, TipFollowsInsertion(robot, clock, gain=0.8), clock,
-                    correct_mm=0.5, replan_mm=3.0).run()
+                    correct_mm=0.5, replan_mm=3.0, corrections_per_step=3).run()
     assert out.stop == L.GOAL
     assert out.corrections >= 1
     assert robot.moves[-1][1].guidewire_insertion_mm > 16.0  # inserted more than planned
@@ -125,7 +125,7 @@ def test_no_frames_longer_than_limit_holds():
 
 def test_deviation_beyond_limit_holds_without_further_motion():
     clock, robot = Clock(), FakeRobot()
-    obs = TipFollowsInsertion(robot, clock, lateral_mm=10.0)
+    obs = TipFollowsInsertion(robot, clock, lateral_mm=12.0)  # 9 mm outside the 3 mm corridor
     out = make_loop(robot, obs, clock, max_deviation_mm=8.0).run()
     assert out.stop == L.DEVIATION and robot.held
     assert len(robot.moves) == 1
@@ -182,7 +182,7 @@ def test_plan_exhausted_without_goal_holds():
 
 
 def test_decide_is_pure_and_classifies_by_thresholds():
-    lim = L.LoopLimits(correct_mm=1.0, replan_mm=3.0, max_deviation_mm=8.0)
+    lim = L.LoopLimits(correct_mm=2.0, replan_mm=3.0, max_deviation_mm=8.0)
     pts = np.array([[0, 0, 0], [0, 0, 4.0]])
     st = L.LoopState()
     exp_px = project(pts[1])[0]
@@ -192,22 +192,26 @@ def test_decide_is_pure_and_classifies_by_thresholds():
         return L.Observation(0.0, True, project(tip)[0], tip, 0, 0.0)
 
     kinds = [L.decide(at(dz, dx), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False,
-                      False).kind for dz, dx in [(0.2, 0), (-2.0, 0), (0, 5.0), (0, 9.0)]]
+                      False).kind for dz, dx in [(0.2, 0), (-2.5, 0), (0, 5.0), (0, 12.0)]]
     assert kinds == ["continue", "correct", "retry", "hold"]
     st.retries = lim.max_retries
     assert L.decide(at(0, 5.0), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False,
                     False).kind == "replan"
-    short = L.decide(at(-2.0), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False, False)
-    assert short.shortfall_mm == pytest.approx(lim.correction_gain * 2.0)
+    short = L.decide(at(-2.5), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False, False)
+    assert short.shortfall_mm == pytest.approx(lim.correction_gain * 2.5)
+    ahead = L.decide(at(+2.5), exp_px, pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False, False)
+    assert ahead.kind == "continue"  # never pulled back for being ahead
 
 
 class RollSensitiveTip(TipFollowsInsertion):
-    """Past z = 6 mm the tip only stays on the plan when the wire is rolled by -45 deg
+    """Past z = 6 mm the tip only stays on the plan when the wire is rolled by `good` deg
     from the plan's roll (it takes the wrong branch otherwise)."""
+
+    good = -60.0
 
     def observe(self, after):
         roll = self.robot.rotation
-        self.lateral = 0.0 if self.robot.insertion <= 6.0 or abs(roll + 45.0) < 1e-6 else 5.0
+        self.lateral = 0.0 if self.robot.insertion <= 6.0 or abs(roll - self.good) < 1e-6 else 5.0
         return super().observe(after)
 
 
@@ -219,13 +223,113 @@ class RollRobot(FakeRobot):
         self.rotation = target.guidewire_rotation_deg
 
 
-def test_tip_leaving_the_plan_retracts_rotates_and_retries_until_on_track():
+def test_tip_leaving_the_plan_searches_the_roll_nearest_first_until_on_track():
     clock, robot = Clock(), RollRobot()
     out = make_loop(robot, RollSensitiveTip(robot, clock), clock).run()
     assert out.stop == L.GOAL
-    retracts = [m for m in robot.moves if "retry" in m[0]]
-    assert len(retracts) == 2  # +45 failed, -45 worked
-    assert retracts[0][1].guidewire_insertion_mm < 4.0  # pulled back behind the good node
-    assert robot.moves[-1][1].guidewire_rotation_deg == pytest.approx(-45.0)
+    backs = [m for m in robot.moves if "-back-" in m[0]]
+    turns = [m for m in robot.moves if "-turn-" in m[0] and "-part" not in m[0]]
+    # +30, -30, +60 failed, -60 worked: four retract-and-turn attempts, nearest first
+    assert len(backs) == len(turns) == 4
+    assert [t[1].guidewire_rotation_deg for t in turns] == pytest.approx([30, -30, 60, -60])
+    assert backs[0][1].guidewire_insertion_mm < 4.0  # pulled back behind the good node
+    # the roll turns only once the tools are pulled back, never while pushing
+    for b, t in zip(backs, turns):
+        assert t[1].guidewire_insertion_mm == pytest.approx(b[1].guidewire_insertion_mm)
+        assert b[1].guidewire_rotation_deg != t[1].guidewire_rotation_deg
+    assert robot.moves[-1][1].guidewire_rotation_deg == pytest.approx(-60.0)
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
-    assert len({m[1] for m in robot.moves}) == len(robot.moves)
+    assert all(a[1] != b[1] for a, b in zip(robot.moves, robot.moves[1:])), \
+        "the same target was sent twice in a row"
+
+
+def test_roll_found_at_one_trouble_spot_is_the_base_of_the_next_search():
+    clock, robot = Clock(), RollRobot()
+    obs = RollSensitiveTip(robot, clock)
+    loop = make_loop(robot, obs, clock, plan=straight_plan(n=8))
+    seen = []
+    orig = loop._retry
+
+    def spy(axes):
+        orig(axes)
+        seen.append((loop.state.search_base_deg, loop.state.roll_offset_deg))
+
+    loop._retry = spy
+    # once on track at -60, move the "good" roll after z = 16 mm: the search restarts from -60
+    base_observe = obs.observe
+
+    def observe(after):
+        if robot.insertion > 16.0:
+            obs.good = -90.0
+        return base_observe(after)
+
+    obs.observe = observe
+    out = loop.run()
+    assert out.stop == L.GOAL
+    later = [b for b, _r in seen if b != 0.0]
+    assert later and later[0] == pytest.approx(-60.0)
+    assert seen[-1][1] == pytest.approx(-90.0)  # -60 + (-30): the nearest turn first
+
+
+def test_insertion_targets_never_go_below_the_start_configuration():
+    """A correction or a retract that would pull behind the start is clamped (the robot's
+    travel starts there and the driver refuses below)."""
+    clock, robot = Clock(), RollRobot()
+    out = make_loop(robot, RollSensitiveTip(robot, clock), clock, retract_mm=50.0).run()
+    assert out.stop == L.GOAL
+    assert min(m[1].guidewire_insertion_mm for m in robot.moves) >= 0.0
+    assert min(m[1].catheter_insertion_mm for m in robot.moves) >= 0.0
+
+
+def test_corridor_accepts_a_tip_on_the_far_wall_and_rejects_one_in_another_vessel():
+    """The route's corridor is the vessel radius (+ margin) around the lumen centres: a tip
+    riding the opposite wall is in the route, one beyond it is not."""
+    lim = L.LoopLimits()
+    path = project(np.array([[0, 0, 0], [0, 0, 20.0], [0, 0, 40.0]]))
+    radii = np.array([10.0, 10.0, 4.0])
+    far_wall = project(np.array([9.5, 0, 10.0]))[0]
+    other = project(np.array([14.0, 0, 10.0]))[0]
+    narrow = project(np.array([9.5, 0, 38.0]))[0]
+    assert L.corridor_excess_mm(far_wall, path, radii, MM_PER_PX, lim)[0] <= 0
+    assert L.corridor_excess_mm(other, path, radii, MM_PER_PX, lim)[0] > 0
+    assert L.corridor_excess_mm(narrow, path, radii, MM_PER_PX, lim)[0] > 0
+
+
+def test_shortfall_ignores_a_plan_that_wanders_back_over_itself():
+    """A plan looping back (nodes 2..8 far behind node 10) must not make a tip at node 10
+    read as lagging or leading by the loop's length."""
+    pts = np.array([[0, 0, z] for z in (0, 4, 8, 4, 0, 4, 8, 12, 16, 20, 24, 28)], float)
+    px = project(pts)
+    tip = project(np.array([0, 0, 24.0]))[0]
+    short = L.along_path_shortfall_px(tip, px, 10) * MM_PER_PX
+    assert short == pytest.approx(0.0, abs=0.5)
+
+
+def test_plan_nodes_with_lumen_centres_are_compared_by_their_centres():
+    plan = straight_plan()
+    for n in plan["nodes"]:
+        n["centre"] = [n["point"][0] - 3.0, 0.0, n["point"][2]]
+        n["radius_mm"] = 3.0
+    assert np.allclose(L.node_centres(plan)[:, 0], -3.0)
+    assert np.allclose(L.node_radii_of(plan), 3.0)
+    assert L.node_radii_of(straight_plan()) is None
+
+
+def test_tip_ahead_of_the_plan_skips_to_its_node_and_is_never_pulled_back():
+    """The tools take a shorter route than the planned contacts (tip moves 1.5x the
+    insertion): the loop re-issues the remaining steps from the node the tip has reached."""
+    clock, robot = Clock(), FakeRobot()
+    plan = straight_plan(n=10, step_mm=4.0)
+    out = make_loop(robot, TipFollowsInsertion(robot, clock, gain=1.5), clock, plan=plan).run()
+    assert out.stop == L.GOAL
+    kinds = [d["kind"] for d in out.decisions]
+    assert "skip" in kinds and "correct" not in kinds
+    ins = [m[1].guidewire_insertion_mm for m in robot.moves]
+    assert all(b > a for a, b in zip(ins, ins[1:])), "the wire was pulled back"
+    assert len(robot.moves) < len(plan["steps"])
+
+
+def test_node_reached_finds_the_last_node_behind_the_tip():
+    px = project(np.array([[0, 0, z] for z in range(0, 40, 4)], float))
+    assert L.node_reached(project(np.array([0, 0, 17.0]))[0], px, 2) == 4
+    assert L.node_reached(project(np.array([0, 0, 9.0]))[0], px, 2) == 2

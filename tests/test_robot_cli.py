@@ -68,11 +68,21 @@ def test_execute_dry_run_prints_gcode_without_a_robot(capsys, tmp_path):
     assert lines[1].startswith("N2 G21 G90 G94 G1 X5.000 Y2.000 A30.000 B0.000 F")
 
 
-def test_execute_refuses_a_step_beyond_max_step_and_names_it(capsys, fast_cfg, tmp_path):
-    plan = plan_file(tmp_path, [(0, 0, 0, 0), (100, 0, 0, 0)])
+def test_execute_splits_a_step_beyond_max_step_into_moves_within_it(capsys, fast_cfg, tmp_path):
+    plan = plan_file(tmp_path, [(0, 0, 0, 0), (60, 0, 0, 0)])
+    code, out, _ = run(["robot", "execute", str(plan), "--port", "sim", "--config", fast_cfg,
+                        "--json"], capsys)
+    assert code == 0 and json.loads(out)["final"]["guidewire_insertion_mm"] == 60.0
+    code, out, _ = run(["robot", "execute", str(plan), "--dry-run"], capsys)
+    xs = [float(w[1:]) for line in out.splitlines() for w in line.split() if w.startswith("X")]
+    assert xs == [20.0, 40.0, 60.0]  # max_step 25 mm: three moves of 20 mm
+
+
+def test_execute_refuses_a_step_beyond_travel_and_names_it(capsys, fast_cfg, tmp_path):
+    plan = plan_file(tmp_path, [(0, 0, 0, 0), (10, 0, 0, 0), (1000, 0, 0, 0)])
     code, _, err = run(["robot", "execute", str(plan), "--port", "sim", "--config", fast_cfg],
                        capsys)
-    assert code == 2 and "step 1" in err and "max_step" in err
+    assert code == 2 and "step 2" in err and "travel" in err
 
 
 def test_bad_plan_is_a_clear_input_error(capsys, tmp_path):

@@ -44,10 +44,11 @@ class SegmentParams:
     z_high: float = 6.0             # seed threshold (noise units)
     z_low: float = 3.0              # grow threshold
     min_length_mm: float = 4.0      # shortest tool component accepted
-    min_wire_mm: float = 1.5        # shortest visible wire beyond the catheter
+    min_wire_mm: float = 3.0        # shortest visible wire beyond the catheter
     catheter_probe_mm: float = 0.58 # lateral probe: beyond a 0.038" wire's radius, inside a 4 F catheter
     wire_max_fwhm_mm: float = 1.05  # a path this wide (FWHM) everywhere is a catheter (0.038" < 1 mm)
-    catheter_min_ratio: float = 0.18  # ... and at least this fraction of the centre darkness
+    catheter_min_ratio: float = 0.15  # ... and at least this fraction of the centre attenuation
+    catheter_dark_ratio: float = 0.2  # ... or of the centre darkness
     thin_end_ratio: float = 0.85    # an end this much thinner (FWHM) than the other is wire
     catheter_step_t: float = 6.0    # t statistic of the catheter's darkness beside the path
     trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
@@ -510,10 +511,20 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     sig = 1.4826 * float(np.median(np.abs(np.diff(side)))) / np.sqrt(2.0) + 1e-9
     m = max(3, min(n_end, 12))
 
+    # in attenuation (-log transmission) the ratio separates a catheter's wall from the
+    # blurred edge of a thick, nearly opaque wire tip
+    att_side = -np.log1p(-np.clip(side, 0.0, 0.99))
+    att_depth = -np.log1p(-np.clip(depth, 1e-6, 0.99))
+    rel = att_side / att_depth
+    # ... or, for a thin opaque wire inside the catheter (its attenuation dominates), the
+    # plain darkness ratio
+    rel_dark = side / np.maximum(depth, 1e-6)
+    is_cath = (rel > p.catheter_min_ratio) | (rel_dark > p.catheter_dark_ratio)
+
     def cath_end(sl):
-        sv, dv = side[sl], depth[sl]
+        sv = side[sl]
         return (sv.mean() / (sig / np.sqrt(len(sv))) > p.catheter_step_t
-                and sv.mean() > p.catheter_min_ratio * float(np.median(dv)))
+                and float(np.mean(is_cath[sl])) > 0.5)
 
     e = 4 if n > 2 * m + 8 else 0           # skip the end samples (a tip's own end profile)
     s0, s1 = slice(e, e + m), slice(n - m - e, n - e)
@@ -530,9 +541,8 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     if c0 or c1:
         # the catheter tip: the last sample (from the catheter end) still dark beside the path
         # relative to its centre (scale-free: the catheter's darkness varies with inclination)
-        rel = side / np.maximum(depth, 1e-9)
-        rel_f = _median_filter_1d(rel if c0 else rel[::-1], 5)
-        above = np.nonzero(rel_f[: n - 4] > p.catheter_min_ratio)[0]   # the tip's own end profile excluded
+        cf = _median_filter_1d(is_cath.astype(np.float64) if c0 else is_cath[::-1].astype(np.float64), 5)
+        above = np.nonzero(cf[: n - 4] > 0.5)[0]          # the tip's own end profile excluded
         k_split = int(above[-1]) + 1 if len(above) else m // 2    # the last catheter-dark sample
         flip = c1                                 # the catheter end is the base
         k0 = k_split
@@ -556,16 +566,30 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     tip, tdir = _refine_tip(grey, wire, wire_width)
     if not np.isfinite(tip).all():
         tip = wire[-1]
+    if min(tip[0], tip[1], w - 1 - tip[0], h - 1 - tip[1]) < p.profile_half_full + 4.0:
+        # a tip at the border cannot be told from a wire that goes on outside the image
+        return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), cath_tip, tool,
+                             float("nan"), score, "tip at the image border", timings)
     wire = np.concatenate([wire[:-1], tip[None]])
     return WireDetection(True, tip, wire, tdir, cath_tip, tool, wire_width, score, "", timings)
 
 
 def _refine_tip(grey: np.ndarray, wire: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel tip: the half-contrast crossing along the wire axis near the path end."""
-    end = wire[-1]
+    # the axis: a line through the sub-pixel centreline just behind the end (the end
+    # sample's own profile is biased), the search starts at the end projected onto it
     k = min(len(wire) - 1, 6)
-    tdir = end - wire[-1 - k]
+    tdir = wire[-1] - wire[-1 - k]
     tdir /= max(np.linalg.norm(tdir), 1e-9)
+    seg = wire[max(0, len(wire) - 6):max(1, len(wire) - 1)]
+    if len(seg) >= 3:
+        c = seg.mean(axis=0)
+        _, _, vt = np.linalg.svd(seg - c)
+        axis = vt[0] if vt[0] @ tdir > 0 else -vt[0]
+        tdir = axis
+        end = c + ((wire[-1] - c) @ axis) * axis
+    else:
+        end = wire[-1]
     nrm = np.array([-tdir[1], tdir[0]])
     lat = max(0.5, 0.25 * width)
     prof = _axial_profile(grey, end, tdir, nrm, -14.0, 10.0, 0.25, lat)

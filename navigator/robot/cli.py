@@ -267,11 +267,13 @@ def execute_cmd(
     steps = _load_plan(plan)
     cfg = load_config(config)
     if dry_run:
-        pos = AxisPositions()
-        for n, (_, _, target) in enumerate(steps, start=1):
-            line, _ = plan_gcode(cfg, pos, target, n)
-            typer.echo(line or f"(step {n}: no motion)")
-            pos = target
+        pos, n = AxisPositions(), 0
+        for _index, _, target in steps:
+            for sub in split_move(cfg, pos, target):
+                n += 1
+                line, _ = plan_gcode(cfg, pos, sub, n)
+                typer.echo(line or f"(step {n}: no motion)")
+                pos = sub
         return
 
     def go(r):
@@ -288,13 +290,18 @@ def execute_cmd(
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                       TextColumn("{task.fields[pos]}"), console=console) as bar:
             task = bar.add_task("executing", total=len(steps), pos="")
+            start = st.positions
             for index, primitive, target in steps:
                 bar.update(task, description=f"step {index} {primitive}")
+                parts = split_move(cfg, start, target)
                 try:
-                    r.move(target, move_id=f"{plan.name}:{index}")
-                    st = r.wait_idle(r.last_move_s * 2 + cfg.idle_margin_s)
+                    for k, sub in enumerate(parts, start=1):
+                        mid = f"{plan.name}:{index}" + (f".{k}" if len(parts) > 1 else "")
+                        r.move(sub, move_id=mid)
+                        st = r.wait_idle(r.last_move_s * 2 + cfg.idle_margin_s)
                 except RobotError as err:
                     raise RobotError(f"{plan.name} step {index} ({primitive}): {err}") from None
+                start = target
                 done.append(index)
                 p = st.positions
                 bar.update(task, advance=1, pos=(
@@ -306,6 +313,16 @@ def execute_cmd(
         else:
             typer.echo(f"done: {len(done)} steps, robot idle at {st.positions}")
     _run(port, config, go)
+
+
+def split_move(cfg, start, target) -> list:
+    """Targets (AxisPositions) from start to target, each move within every axis' max_step
+    (a plan step can be longer: a catheter catching up over the wire)."""
+    from navigator.robot.base import AxisPositions
+
+    a, b = start.as_dict(), target.as_dict()
+    n = max([1] + [math.ceil(abs(b[ax.name] - a[ax.name]) / ax.max_step) for ax in cfg.axes])
+    return [AxisPositions(**{k: a[k] + (b[k] - a[k]) * i / n for k in a}) for i in range(1, n + 1)]
 
 
 @robot_app.command("sim")

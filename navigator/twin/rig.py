@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from navigator.imaging.sources import Frame, FrameSource
 from navigator.robot.base import AXES, AxisPositions
 
 
@@ -93,30 +94,21 @@ class DigitalTwin:
         self.robot.close()
 
 
-class TwinSource:
-    """Frame source over the twin: every read renders the tools where they are now."""
+class TwinSource(FrameSource):
+    """Frame source over the twin: every read renders the tools where the motors are now."""
+
+    spec = "sim"
 
     def __init__(self, twin: DigitalTwin):
         self.twin = twin
         self.index = 0
 
-    def read(self, timeout_s: float = 1.0):
-        from navigator.imaging.sources import Frame
-
+    def read(self, timeout_s: float = 1.0) -> Frame:
         image, truth = self.twin.render()
         frame = Frame(timestamp=time.monotonic(), image=image,
                       meta={"index": self.index, "truth": truth, "source": "sim"})
         self.index += 1
         return frame
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def truth_json(truth: dict) -> dict:
