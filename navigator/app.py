@@ -41,6 +41,13 @@ class RunConfig:
     limits: LoopLimits = LoopLimits()
     replan_iterations: int = 20_000
     image_every: int = 2                   # rerun: log every k-th frame image
+    # The C-arm view (LAO+/RAO-, cranial+/caudal-, deg). None: calibration/carm.toml's
+    # (the live C-arm's). The twin's default is LAO 45, the clinical arch view: in A/P the
+    # wire turning anterior into the branch ostia is foreshortened to a hook that
+    # segment_wire takes for the catheter (measured: all 6 phantom/target runs lost the tip
+    # at the arch top in A/P; 3 of 6 reached the goal in LAO 45, same code otherwise).
+    view_deg: tuple[float, float] | None = None
+    twin_view_deg: tuple[float, float] = (45.0, 0.0)
 
 
 @dataclass
@@ -84,6 +91,19 @@ def view_points(anatomy) -> np.ndarray:
     return sel if len(sel) else v
 
 
+def route_view_points(anatomy, plan, target: str) -> np.ndarray:
+    """(N, 3) mm the view is centred on: the planned route from its first contact to the
+    target's distal landmark (the loop must see the tip all the way to the goal; framing
+    the whole arch from the aortic root put the carotid goals at the detector's edge)."""
+    from navigator.anatomy.model import canonical_label
+
+    pts = [np.asarray([n.point for n in plan.nodes], float).reshape(-1, 3)]
+    key = canonical_label(target) or target
+    if key in anatomy.landmarks:
+        pts.append(np.asarray(anatomy.landmarks[key][-1:], float))
+    return np.vstack(pts)
+
+
 def visible_landmarks(anatomy, carm, margin_px: float = 20.0) -> list[str]:
     """Landmark labels (not 'start') whose first point projects inside the detector."""
     w, h = carm.detector_px
@@ -114,19 +134,35 @@ def simulated_registration(anatomy, carm, error_mm: float, seed: int):
     return register_from_pixels(carm, anatomy, pixels), pixels
 
 
-def goal_samples(anatomy, target: str, per_face: int = 4) -> np.ndarray:
+def goal_samples(anatomy, target: str, per_face: int = 10, erode_mm: float = 5.0) -> np.ndarray:
     """(M, 3) mm points covering the target's goal region (the wall faces of
     `regions.goal_faces`, as the planner and the ground truth use it): a barycentric grid of
-    `per_face` steps on each face (the phantoms' faces are long slivers along the vessels)."""
+    `per_face` steps on each face (the phantoms' faces are long slivers along the vessels),
+    kept where the nearest wall face is a goal face, as `true_in_goal` decides, and at least
+    `erode_mm` from any wall point outside the region."""
     from navigator.planning.planner import context
 
     ctx = context(anatomy)
     goal, _avoid = ctx.masks_for(anatomy, target.upper(), None)
-    tri = ctx.S.tri[goal]
+    from scipy.spatial import cKDTree
+
+    from navigator.geometry import closest_points
+
     w = [(i / per_face, j / per_face) for i in range(per_face + 1)
          for j in range(per_face + 1 - i)]
     W = np.array([(a, b, 1.0 - a - b) for a, b in w])
-    return np.einsum("mk,fkd->fmd", W, tri).reshape(-1, 3)
+    pts = np.einsum("mk,fkd->fmd", W, ctx.S.tri[goal]).reshape(-1, 3)
+    other = np.einsum("mk,fkd->fmd", W, ctx.S.tri[~goal & ctx.S.wall]).reshape(-1, 3)
+    # keep the samples whose nearest wall face is a goal face (the ground truth's test) and
+    # that lie `erode_mm` inside the region (the registration error shifts the image)
+    _q, face, _d = closest_points(ctx.S, pts)
+    keep = goal[np.asarray(face, int)]
+    _q, oface, _d = closest_points(ctx.S, other)
+    other = other[~goal[np.asarray(oface, int)]]
+    if len(other):
+        dist, _i = cKDTree(other).query(pts)
+        keep &= dist >= erode_mm
+    return pts[keep] if keep.any() else pts
 
 
 def goal_checker(anatomy, target: str, registration, carm):
@@ -413,11 +449,16 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
 
     say = progress or (lambda msg: None)
     anatomy = load(cfg.anatomy, faces=cfg.faces)
-    carm = load_carm().centred_on(view_points(anatomy))
+    carm = load_carm()
+    view = cfg.view_deg if cfg.view_deg is not None else (
+        cfg.twin_view_deg if cfg.source == "sim" else None)
+    if view is not None:
+        carm = carm.with_view(*map(float, view))
     say(f"planning {cfg.anatomy} -> {cfg.target.upper()}")
     plan0 = make_plan(anatomy, cfg.target, cfg.seed)
     if not plan0.success:
         raise InputError(f"no plan to {cfg.target}: {plan0.reason}")
+    carm = carm.centred_on(route_view_points(anatomy, plan0, cfg.target))
     twin = None
     sim = cfg.source == "sim"
     if sim:

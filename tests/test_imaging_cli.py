@@ -62,7 +62,8 @@ def test_segment_reads_a_video_source_and_reports_a_missing_file_in_one_line(fra
     assert exc.value.code == 2
 
 
-def test_calibrate_intrinsics_recovers_the_focal_length_of_rendered_target_views(tmp_path):
+@pytest.mark.parametrize("pattern,spacing,circles", [((9, 6), 12.0, False), ((7, 5), 14.0, True)])
+def test_calibrate_intrinsics_recovers_the_focal_length_of_rendered_target_views(tmp_path, pattern, spacing, circles):
     from navigator.imaging.calibrate import render_target
     from navigator.registration import _rot_axis
 
@@ -75,13 +76,14 @@ def test_calibrate_intrinsics_recovers_the_focal_length_of_rendered_target_views
     for k, (ax, ang) in enumerate([((1, 0, 0), 0), ((1, 0, 0), 25), ((0, 1, 0), -25), ((1, 1, 0), 30),
                                     ((1, -1, 0), -30), ((0, 1, 1), 20)]):
         rot = _rot_axis(np.asarray(ax, float), np.radians(ang)) @ base_rot
-        img = render_target(carm, (9, 6), 12.0, rot, iso + [5.0 * k - 10, 0, 3.0 * k])
+        img = render_target(carm, pattern, spacing, rot, iso + [5.0 * k - 10, 0, 3.0 * k], circles=circles)
         p = tmp_path / f"t{k}.png"
         cv2.imwrite(str(p), img)
         paths.append(str(p))
     out = tmp_path / "carm_cal.toml"
-    res = runner.invoke(build_app(), ["calibrate", "intrinsics", *paths, "--pattern", "9x6", "--spacing-mm", "12",
-                                      "--out", str(out), "--json"])
+    args = ["calibrate", "intrinsics", *paths, "--pattern", f"{pattern[0]}x{pattern[1]}", "--spacing-mm",
+            str(spacing), "--out", str(out), "--json"] + (["--circles"] if circles else [])
+    res = runner.invoke(build_app(), args)
     assert res.exit_code == 0, res.output
     r = json.loads(res.output)
     assert len(r["images_used"]) >= 5 and r["rms_px"] < 0.5

@@ -49,6 +49,7 @@ class SegmentParams:
     wire_max_fwhm_mm: float = 1.05  # a path this wide (FWHM) everywhere is a catheter (0.038" < 1 mm)
     catheter_min_ratio: float = 0.15  # ... and at least this fraction of the centre attenuation
     catheter_dark_ratio: float = 0.2  # ... or of the centre darkness
+    wire_cath_fraction: float = 0.25  # the wire part may look catheter-like at most this often
     thin_end_ratio: float = 0.85    # an end this much thinner (FWHM) than the other is wire
     catheter_step_t: float = 6.0    # t statistic of the catheter's darkness beside the path
     trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
@@ -539,11 +540,17 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
                              path, float("nan"), score, "only catheter visible (both ends are catheter)", timings)
     if c0 or c1:
-        # the catheter tip: the last sample (from the catheter end) still dark beside the path
-        # relative to its centre (scale-free: the catheter's darkness varies with inclination)
-        cf = _median_filter_1d(is_cath.astype(np.float64) if c0 else is_cath[::-1].astype(np.float64), 5)
-        above = np.nonzero(cf[: n - 4] > 0.5)[0]          # the tip's own end profile excluded
-        k_split = int(above[-1]) + 1 if len(above) else m // 2    # the last catheter-dark sample
+        # the catheter tip: where the samples turn from catheter-like to wire-like
+        cf = (is_cath if c0 else is_cath[::-1]).astype(np.float64)
+        # the split k that best explains "catheter before, wire after" (robust to scattered
+        # catheter-looking samples on the wire): min over k of #wire-like before + #catheter-like after
+        before = np.concatenate([[0.0], np.cumsum(1.0 - cf)])
+        after = np.concatenate([[0.0], np.cumsum(cf[::-1])])[::-1]
+        k_split = int(np.argmin(before + after))
+        if k_split < n and float(cf[k_split:].mean()) > p.wire_cath_fraction:
+            return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
+                                 path, float("nan"), score, "only catheter visible (no clean wire beyond it)",
+                                 timings)
         flip = c1                                 # the catheter end is the base
         k0 = k_split
         has_cath = True
