@@ -45,7 +45,6 @@ def run_cmd(
     from dataclasses import replace
 
     from navigator.app import RunConfig, run_navigation
-    from navigator.loop import LoopLimits
     from navigator.twin.rig import TwinSettings
 
     if rrd is not None and connect is not None:
