@@ -55,7 +55,8 @@ class RunResult:
     outcome: Outcome
     plan: dict
     config: dict
-    true_success: bool | None = None       # twin ground truth: true tip in the goal region
+    true_success: bool | None = None       # twin ground truth: true tip in the goal ball
+    true_success_faces: bool | None = None  # ... nearest wall face a goal face (planner's)
     true_tip_error_mm: list = field(default_factory=list)
     final_true_tip_mm: list | None = None
     registration: dict | None = None
@@ -69,8 +70,9 @@ class RunResult:
         lat = np.asarray(o.latencies_ms) if o.latencies_ms else np.zeros(0)
         return {
             "stop": o.stop, "reason": o.reason, "success": o.success,
-            "true_success": self.true_success, "steps": o.steps_executed,
-            "corrections": o.corrections, "replans": o.replans,
+            "true_success": self.true_success, "true_success_faces": self.true_success_faces,
+            "steps": o.steps_executed,
+            "corrections": o.corrections, "replans": o.replans, "commands": o.commands,
             "duration_s": round(o.duration_s, 3), "frames": self.frames,
             "latency_ms_median": round(float(np.median(lat)), 2) if lat.size else None,
             "latency_ms_max": round(float(lat.max()), 2) if lat.size else None,
@@ -134,54 +136,39 @@ def simulated_registration(anatomy, carm, error_mm: float, seed: int):
     return register_from_pixels(carm, anatomy, pixels), pixels
 
 
-def goal_samples(anatomy, target: str, per_face: int = 10, erode_mm: float = 5.0) -> np.ndarray:
-    """(M, 3) mm points covering the target's goal region (the wall faces of
-    `regions.goal_faces`, as the planner and the ground truth use it): a barycentric grid of
-    `per_face` steps on each face (the phantoms' faces are long slivers along the vessels),
-    kept where the nearest wall face is a goal face, as `true_in_goal` decides, and at least
-    `erode_mm` from any wall point outside the region."""
-    from navigator.planning.planner import context
-
-    ctx = context(anatomy)
-    goal, _avoid = ctx.masks_for(anatomy, target.upper(), None)
-    from scipy.spatial import cKDTree
-
-    from navigator.geometry import closest_points
-
-    w = [(i / per_face, j / per_face) for i in range(per_face + 1)
-         for j in range(per_face + 1 - i)]
-    W = np.array([(a, b, 1.0 - a - b) for a, b in w])
-    pts = np.einsum("mk,fkd->fmd", W, ctx.S.tri[goal]).reshape(-1, 3)
-    other = np.einsum("mk,fkd->fmd", W, ctx.S.tri[~goal & ctx.S.wall]).reshape(-1, 3)
-    # keep the samples whose nearest wall face is a goal face (the ground truth's test) and
-    # that lie `erode_mm` inside the region (the registration error shifts the image)
-    _q, face, _d = closest_points(ctx.S, pts)
-    keep = goal[np.asarray(face, int)]
-    _q, oface, _d = closest_points(ctx.S, other)
-    other = other[~goal[np.asarray(oface, int)]]
-    if len(other):
-        dist, _i = cKDTree(other).query(pts)
-        keep &= dist >= erode_mm
-    return pts[keep] if keep.any() else pts
-
-
-def goal_checker(anatomy, target: str, registration, carm):
-    """at_goal(tip_mm, tip_px): the tip's image lies within max(1.5 mm, half the local
-    vessel radius) (mm at the isocentre) of the projected goal region."""
+def goal_sphere(anatomy, target: str) -> tuple[np.ndarray, float]:
+    """((3,) mm, mm): the target's goal region as `navigator.anatomy.regions` defines it
+    around a one-point landmark (its distal point): the ball of radius d_wall + the local
+    vessel radius, d_wall the point's distance to the nearest wall."""
     from navigator.anatomy.model import canonical_label
     from navigator.anatomy.regions import local_radius
+    from navigator.geometry import closest_points
+    from navigator.planning.planner import context
 
     key = canonical_label(target) or target
-    r = float(local_radius(anatomy, anatomy.landmarks[key][-1]))
-    tol = max(1.5, 0.5 * r) if math.isfinite(r) else 1.5
-    goal_px = registration.project(carm, goal_samples(anatomy, key))
+    c = np.asarray(anatomy.landmarks[key][-1], float)
+    _q, _f, d_wall = closest_points(context(anatomy).S, c[None])
+    r = float(local_radius(anatomy, c))
+    r = r if math.isfinite(r) else float(np.asarray(d_wall)[0])
+    return c, float(np.asarray(d_wall)[0]) + r
+
+
+GOAL_MARGIN_MM = 1.5  # the loop sees the tip in the goal this far inside its image (the
+                      # registration error, 1-2 mm, shifts the projected goal)
+
+
+def goal_checker(anatomy, target: str, registration, carm, margin_mm: float = GOAL_MARGIN_MM):
+    """at_goal(tip_mm, tip_px): the tip's image lies inside the projected goal ball
+    (`goal_sphere`) by `margin_mm` (mm at the isocentre; at least 1 mm radius left)."""
+    c, radius = goal_sphere(anatomy, target)
+    goal_px = registration.project(carm, c[None])[0]
     mmpp = float(carm.mm_per_px_at_isocentre)
+    tol = max(1.0, radius - margin_mm)
 
     def at_goal(tip_mm, tip_px) -> bool:
         if tip_px is None:
             return False
-        d = np.linalg.norm(goal_px - np.asarray(tip_px, float), axis=1).min() * mmpp
-        return bool(d <= tol)
+        return bool(np.linalg.norm(np.asarray(tip_px, float) - goal_px) * mmpp <= tol)
 
     return at_goal
 
@@ -207,7 +194,15 @@ def node_radii(anatomy, points: np.ndarray) -> np.ndarray:
 
 
 def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
-    """Ground truth: the tip's nearest wall face is a goal face of the target."""
+    """Ground truth: the true tip lies in the target's goal ball (`goal_sphere`, the
+    regions' semantics applied to the tip; the nearest-goal-face test, `true_in_goal_faces`,
+    depends on the mesh: the phantoms' long sliver faces put "goal" faces 30 mm short)."""
+    c, radius = goal_sphere(anatomy, target)
+    return bool(np.linalg.norm(np.asarray(tip_mm, float) - c) <= radius)
+
+
+def true_in_goal_faces(anatomy, target: str, tip_mm: np.ndarray) -> bool:
+    """Ground truth as the planner sees it: the tip's nearest wall face is a goal face."""
     from navigator.geometry import closest_points
     from navigator.planning.planner import context
 
@@ -252,6 +247,7 @@ def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndar
 # classic RCCA seed 0 launches 13.6 mm through tissue from the LCCA into the RCCA).
 MAX_EXCURSION_MM = 1.0
 PLAN_ATTEMPTS = 4
+REPLAN_ATTEMPTS = 2
 
 
 def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
@@ -350,7 +346,7 @@ def with_approach(d: dict, anatomy, step_mm: float = 3.0) -> dict:
     dist = float(np.linalg.norm(goal - last))
     if dist <= step_mm or path_excursion_mm(anatomy, [last, goal]).max() > MAX_EXCURSION_MM:
         return d
-    n = int(math.ceil(dist / step_mm))
+    n = math.ceil(dist / step_mm)
     r = float(local_radius(anatomy, goal))
     r = r if math.isfinite(r) else float(d["nodes"][-1].get("radius_mm", 0.0))
     base = dict(d["steps"][-1]["absolute"])
@@ -518,8 +514,9 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
 
         def replan(start_mm, direction):
             try:
+                # two seeds at most: the replan budget is 50 ms
                 p = make_plan(anatomy, cfg.target, cfg.seed + 1, inside_point(anatomy, start_mm),
-                              direction, cfg.replan_iterations)
+                              direction, cfg.replan_iterations, attempts=REPLAN_ATTEMPTS)
             except InputError:
                 return None
             if not p.success:
@@ -552,6 +549,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
             tip = twin.shapes().guidewire_tip
             result.final_true_tip_mm = list(map(float, tip))
             result.true_success = true_in_goal(anatomy, cfg.target, tip)
+            result.true_success_faces = true_in_goal_faces(anatomy, cfg.target, tip)
         if writer is not None:
             writer.append_event({"kind": "end", **result.summary()})
             writer.update_session({"outcome": result.summary()})

@@ -6,7 +6,22 @@ The loop only sees narrow interfaces: a robot (`navigator.robot.base.Robot`), an
 (`observe() -> Observation`, which wraps frame source, segmentation, tracking and
 back-projection) and a planner callable. `decide` is a pure function of the plan, the
 observation and the loop state, so `replay` can re-run it on recorded observations and
-compare its decisions with the recorded ones.
+compare its decisions with the recorded ones (the clock readings it used are recorded too).
+
+What the tip is compared with (all in the image, mm at the isocentre):
+- the route's corridor: the lumen centres beside the planned contacts (`node_centres`) with
+  a half width of the vessel radius + lumen_margin_mm. The contacts hug one wall (the arch's
+  inner side) while the tools ride the other; a tip in the corridor is in the right vessel.
+- its place along the projected path near node k: behind by more than correct_mm is
+  corrected by inserting more (once per step, up to final_corrections at the last step);
+  ahead by more than skip_mm, the remaining steps resume from the node it has reached
+  (skip); it is never pulled back for being ahead.
+Leaving the corridor starts a closed-loop roll search (retry): both tools are pulled back
+behind the last step that was in the corridor, then further until the tip is seen back in
+it, turned by the next RETRY_ROLLS_DEG offset (nearest first), and advanced step by step;
+after max_retries the loop replans from the observed tip. Every target is clamped to the
+start configuration before it is sent, split into moves of bounded size, and never sent
+twice in a row; move ids are unique.
 """
 
 from __future__ import annotations
@@ -47,8 +62,8 @@ class LoopLimits:
     no_frame_s: float = 2.0        # no frame this long: hold
     move_timeout_s: float = 30.0
     max_replans: int = 5
-    max_retries: int = 9           # retract-and-rotate attempts at one trouble spot
-    retract_mm: float = 15.0       # how far behind the last good node a retry pulls back
+    max_retries: int = 11          # retract-and-rotate attempts at one trouble spot
+    retract_mm: float = 8.0        # how far behind the last good node a retry pulls back
                                    # both tools (out of the wrong branch's ostium)
     retract_step_mm: float = 5.0   # then further, this much at a time, while the tip is
     retract_max_mm: float = 40.0   # seen outside the route (at most this much further)
@@ -61,6 +76,8 @@ class LoopLimits:
     correction_gain: float = 0.6   # fraction of the along-path lag corrected at once
     corrections_per_step: int = 1  # then the loop moves on (a lag that one correction does
                                    # not remove is the route's length, not slip)
+    final_corrections: int = 6     # at the last step: the tip still lags (slip, a longer
+                                   # route than planned) and the goal lies just ahead
     max_steps: int = 400           # commands sent, corrections included
     min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
                                    # the robot's travel starts there and it refuses below)
@@ -124,7 +141,7 @@ class LoopState:
 
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
-RETRY_ROLLS_DEG = (30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 135.0, -135.0, 180.0)
+RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 
 
 class Observer(Protocol):
@@ -229,7 +246,7 @@ def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
 
 
 def corridor_excess_mm(tip_px: np.ndarray, path_px: np.ndarray, radii_mm: np.ndarray,
-                       mm_per_px: float, limits: "LoopLimits") -> tuple[float, float, float]:
+                       mm_per_px: float, limits: LoopLimits) -> tuple[float, float, float]:
     """(excess, lateral, tolerance) mm: how far the tip lies outside the corridor of the whole
     projected route (half width radius_fraction * r + lumen_margin_mm, at least replan_mm,
     r the vessel radius interpolated along each segment), its distance to the nearest
@@ -307,7 +324,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         if j > k:
             return Decision("skip", k, f"tip {-short:.2f} mm ahead of node {k} along the path: "
                             f"continue from node {j}", dev, short, node=j)
-    if short > limits.correct_mm and state.step_corrections < limits.corrections_per_step:
+    budget = limits.final_corrections if last_step else limits.corrections_per_step
+    if short > limits.correct_mm and state.step_corrections < budget:
         if state.corrections >= limits.max_corrections:
             return Decision("hold", k, "too many corrections", dev, short, stop=DEVIATION)
         short = float(np.clip(limits.correction_gain * short, -limits.max_correction_mm,
@@ -347,6 +365,7 @@ class Outcome:
     duration_s: float
     latencies_ms: list[float]
     replan_ms: list[float]
+    commands: int = 0              # moves sent (split parts, retries and corrections included)
 
     @property
     def success(self) -> bool:
@@ -430,7 +449,7 @@ class NavigationLoop:
             self._emit("state", state="goal", reason=reason)
         return Outcome(stop, reason, self.state.step, self.state.corrections,
                        self.state.replans, self.decisions, self.clock() - t0,
-                       self.latencies_ms, self.replan_ms)
+                       self.latencies_ms, self.replan_ms, self.state.commands)
 
     def _command(self, axes: dict, move_id: str, arrival: float | None) -> None:
         """Send one target (split into moves of at most max_rotation_step_deg and
@@ -496,7 +515,8 @@ class NavigationLoop:
                        expected_px=list(map(float, self.points_px[k])), state=self._counters(),
                        radius_mm=float(self.radii[k]),
                        clock={"now": now, "last_seen": st.last_seen, "last_frame": st.last_frame})
-            if obs.found or dec.kind != "continue":
+            # without a lost-tip limit (the open loop) nothing waits for the tip to reappear
+            if obs.found or dec.kind != "continue" or not np.isfinite(lim.tip_lost_s):
                 return obs, dec
 
     def _execute(self) -> tuple[str, str]:
@@ -523,6 +543,7 @@ class NavigationLoop:
                 st.step_corrections = 0
             elif dec.kind == "retry":
                 self._retry(axes)
+                arrival = None  # the retry's own moves came between that frame and the next
             elif dec.kind == "skip":
                 self._skip_to(dec.node)
             elif dec.kind == "correct":
@@ -599,7 +620,7 @@ class NavigationLoop:
             obs = self.observer.observe(after=self.clock())
             if not obs.found or obs.tip_px is None:
                 break
-            excess, side, tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
+            excess, _side, tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
                                                    self.mm_per_px, lim)
             self._emit("retract_check", frame_index=obs.frame_index,
                        tip_px=list(map(float, obs.tip_px)), excess_mm=excess,
@@ -614,7 +635,7 @@ class NavigationLoop:
                                                nxt["guidewire_insertion_mm"])
             extra += lim.retract_step_mm
             self._command(nxt, f"plan{st.replans}-retry{st.retries}-back{int(extra)}"
-                          f"-c{st.commands}", None)
+                          f"-c{st.commands}", obs.arrival or None)
             back = nxt
         return back
 

@@ -46,7 +46,9 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
         return row
     s = res.summary()
     an = run_analysis([rec], out=rec / "analysis").summary["pooled"]
-    row.update({k: s[k] for k in ("stop", "true_success", "duration_s", "corrections", "replans",
+    row.update({k: s[k] for k in ("stop", "true_success", "true_success_faces", "duration_s",
+                                  "corrections", "replans",
+                                  "commands",
                                   "latency_ms_median", "latency_ms_max", "replan_ms_max",
                                   "true_tip_error_mm_max", "steps", "frames")})
     row["stage_ms"] = s["stage_ms"]
@@ -62,7 +64,10 @@ def _agg(rows: list[dict]) -> dict:
         v = [r[key] for r in rows if r.get(key) is not None and math.isfinite(r[key])]
         return round(float(fn(v)), 3) if v else None
 
+    ok_faces = [r for r in rows if r.get("true_success_faces")]
     return {"runs": len(rows), "success_rate": round(len(ok) / max(len(rows), 1), 3),
+            "success_rate_goal_faces": round(len(ok_faces) / max(len(rows), 1), 3),
+            "loop_says_goal": sum(r.get("stop") == "goal" for r in rows),
             "time_to_target_s_mean": (round(float(np.mean([r["duration_s"] for r in ok])), 2)
                                       if ok else None),
             "tracking_error_mm_max": stat("tracking_error_mm_max", max),
@@ -72,7 +77,18 @@ def _agg(rows: list[dict]) -> dict:
             "replans_mean": stat("replans", np.mean),
             "latency_ms_median": stat("latency_ms_median", np.median),
             "latency_ms_max": stat("latency_ms_max", max),
-            "replan_ms_max": stat("replan_ms_max", max)}
+            "replan_ms_max": stat("replan_ms_max", max),
+            "commands_mean": stat("commands", np.mean),
+            **{f"{k}_median": _stage(rows, k) for k in STAGES}}
+
+
+STAGES = ("segment_ms", "track_ms", "backproject_ms", "perception_ms")
+
+
+def _stage(rows: list[dict], key: str) -> float | None:
+    """Median over runs of each run's median per-frame time of one perception stage (ms)."""
+    v = [r["stage_ms"][key] for r in rows if (r.get("stage_ms") or {}).get(key) is not None]
+    return round(float(np.median(v)), 2) if v else None
 
 
 def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
@@ -109,8 +125,8 @@ def print_table(res: dict) -> None:
     c = Console()
     t = Table(title="bench loop: runs")
     cols = ("anatomy", "target", "seed", "mode", "stop", "true_success", "duration_s",
-            "corrections", "replans", "tracking_error_mm_max", "true_tip_error_mm_max",
-            "latency_ms_max")
+            "commands", "corrections", "replans", "tracking_error_mm_max",
+            "true_tip_error_mm_max", "latency_ms_max")
     for col in cols:
         t.add_column(col)
     for r in res["rows"]:

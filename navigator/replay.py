@@ -9,8 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from navigator.errors import InputError
-from navigator.loop import (LoopLimits, LoopState, Observation, decide, node_centres,
-                            node_radii_of)
+from navigator.loop import (
+    LoopLimits,
+    LoopState,
+    decide,
+    node_centres,
+    node_radii_of,
+)
 
 
 def _limits(session: dict) -> LoopLimits:

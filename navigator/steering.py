@@ -111,14 +111,16 @@ ROLL_POLICIES = ("hold", "model")
 
 
 def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
-                 follow_gap_mm: float | None = 15.0, roll_policy: str = "hold") -> dict:
+                 follow_gap_mm: float | None = 15.0, roll_policy: str = "hold",
+                 min_exposed_mm: float = 10.0) -> dict:
     """A copy of the plan (dict) with the catheter following the wire `follow_gap_mm` behind
-    (None: the plan's catheter insertions) and both tools' rolls set by `roll_policy`:
+    (None: the plan's catheter insertions), never closer than `min_exposed_mm` to the wire
+    tip, and both tools' rolls set by `roll_policy`:
 
     - "hold" (default): the roll stays at 0 (the tools as loaded) in every step; the closed
       loop turns it only when it sees the tip leave the route (`NavigationLoop`'s roll
       search). Measured on the perfect twin, open loop, the 6 phantom/target plans: the held
-      roll reaches 3 of 6 goals, "model" 0 of 6 (its rolls swing 100-180 deg between 3 mm
+      roll reaches 3 of 6 goals, "model" 0 of 6 (catheter 10 mm behind) (its rolls swing 100-180 deg between 3 mm
       steps on the arch, and each swing of the stiff angled catheter throws the wire into
       another branch).
     - "model": the Bishop-frame roll that bends the tips towards the path's next turn
@@ -143,6 +145,10 @@ def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
         if follow_gap_mm is not None:
             ab["catheter_insertion_mm"] = max(ab["catheter_insertion_mm"],
                                               ab["guidewire_insertion_mm"] - follow_gap_mm)
+            # ... but never within min_exposed_mm of the wire tip (the plan's launches put it
+            # 6 mm behind): the loop must see the wire beyond the catheter to track the tip
+            ab["catheter_insertion_mm"] = max(0.0, min(
+                ab["catheter_insertion_mm"], ab["guidewire_insertion_mm"] - min_exposed_mm))
             cath = float(rolls[i])
         elif step.get("primitive") == "launch":
             cath = float(rolls[i])
@@ -151,6 +157,7 @@ def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
         step["relative"] = {a: step["absolute"][a] - before[a] for a in step["absolute"]}
     d["steps"] = steps
     d["execution"] = {"rotation": "steered", "roll_policy": roll_policy,
+                      "min_exposed_mm": min_exposed_mm,
                       "lookahead_mm": lookahead_mm,
                       "follow_gap_mm": follow_gap_mm,
                       "zero_bend_direction": [float(x) for x in zero_bend_direction]}

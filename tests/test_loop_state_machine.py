@@ -1,5 +1,7 @@
 """The closed-loop state machine against a fake robot and a scripted observer."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -207,7 +209,7 @@ class RollSensitiveTip(TipFollowsInsertion):
     """Past z = 6 mm the tip only stays on the plan when the wire is rolled by `good` deg
     from the plan's roll (it takes the wrong branch otherwise)."""
 
-    good = -60.0
+    good = -45.0
 
     def observe(self, after):
         roll = self.robot.rotation
@@ -229,15 +231,16 @@ def test_tip_leaving_the_plan_searches_the_roll_nearest_first_until_on_track():
     assert out.stop == L.GOAL
     backs = [m for m in robot.moves if "-back-" in m[0]]
     turns = [m for m in robot.moves if "-turn-" in m[0] and "-part" not in m[0]]
-    # +30, -30, +60 failed, -60 worked: four retract-and-turn attempts, nearest first
-    assert len(backs) == len(turns) == 4
-    assert [t[1].guidewire_rotation_deg for t in turns] == pytest.approx([30, -30, 60, -60])
+    # the offsets before -45 failed, -45 worked: retract-and-turn attempts, nearest first
+    want = list(L.RETRY_ROLLS_DEG[:L.RETRY_ROLLS_DEG.index(-45.0) + 1])
+    assert len(backs) == len(turns) == len(want) >= 3
+    assert [t[1].guidewire_rotation_deg for t in turns] == pytest.approx(want)
     assert backs[0][1].guidewire_insertion_mm < 4.0  # pulled back behind the good node
     # the roll turns only once the tools are pulled back, never while pushing
     for b, t in zip(backs, turns):
         assert t[1].guidewire_insertion_mm == pytest.approx(b[1].guidewire_insertion_mm)
         assert b[1].guidewire_rotation_deg != t[1].guidewire_rotation_deg
-    assert robot.moves[-1][1].guidewire_rotation_deg == pytest.approx(-60.0)
+    assert robot.moves[-1][1].guidewire_rotation_deg == pytest.approx(-45.0)
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
     assert all(a[1] != b[1] for a, b in zip(robot.moves, robot.moves[1:])), \
         "the same target was sent twice in a row"
@@ -255,20 +258,20 @@ def test_roll_found_at_one_trouble_spot_is_the_base_of_the_next_search():
         seen.append((loop.state.search_base_deg, loop.state.roll_offset_deg))
 
     loop._retry = spy
-    # once on track at -60, move the "good" roll after z = 16 mm: the search restarts from -60
+    # once on track at -45, move the "good" roll after z = 16 mm: the search restarts there
     base_observe = obs.observe
 
     def observe(after):
         if robot.insertion > 16.0:
-            obs.good = -90.0
+            obs.good = -60.0
         return base_observe(after)
 
     obs.observe = observe
     out = loop.run()
     assert out.stop == L.GOAL
     later = [b for b, _r in seen if b != 0.0]
-    assert later and later[0] == pytest.approx(-60.0)
-    assert seen[-1][1] == pytest.approx(-90.0)  # -60 + (-30): the nearest turn first
+    assert later and later[0] == pytest.approx(-45.0)
+    assert seen[-1][1] == pytest.approx(-60.0)  # -45 + (-15): the nearest turn first
 
 
 def test_insertion_targets_never_go_below_the_start_configuration():
@@ -325,7 +328,7 @@ def test_tip_ahead_of_the_plan_skips_to_its_node_and_is_never_pulled_back():
     kinds = [d["kind"] for d in out.decisions]
     assert "skip" in kinds and "correct" not in kinds
     ins = [m[1].guidewire_insertion_mm for m in robot.moves]
-    assert all(b > a for a, b in zip(ins, ins[1:])), "the wire was pulled back"
+    assert all(b > a for a, b in itertools.pairwise(ins)), "the wire was pulled back"
     assert len(robot.moves) < len(plan["steps"])
 
 
@@ -333,3 +336,27 @@ def test_node_reached_finds_the_last_node_behind_the_tip():
     px = project(np.array([[0, 0, z] for z in range(0, 40, 4)], float))
     assert L.node_reached(project(np.array([0, 0, 17.0]))[0], px, 2) == 4
     assert L.node_reached(project(np.array([0, 0, 9.0]))[0], px, 2) == 2
+
+
+def test_open_loop_without_a_lost_tip_limit_never_waits_for_the_tip():
+    """The paper's open loop (no limits) executes every step once even when perception never
+    sees the tip (it used to coast on the same frame forever)."""
+    import math
+
+    clock, robot = Clock(), FakeRobot()
+    obs = TipFollowsInsertion(robot, clock, visible=lambda i: False)
+    out = make_loop(robot, obs, clock, correct_mm=math.inf, replan_mm=math.inf,
+                    max_deviation_mm=math.inf, tip_lost_s=math.inf, no_frame_s=math.inf).run()
+    assert out.stop == L.STEPS_EXHAUSTED
+    assert len(robot.moves) == 4 and obs.i == 4
+
+
+def test_last_step_keeps_correcting_a_lagging_tip_up_to_the_final_budget():
+    """Slip leaves the tip short of the goal after the last step: the loop keeps inserting
+    (final_corrections) instead of stopping with the steps exhausted."""
+    clock, robot = Clock(), FakeRobot()
+    out = make_loop(robot, TipFollowsInsertion(robot, clock, gain=0.85), clock,
+                    correct_mm=0.3).run()
+    assert out.stop == L.GOAL
+    finals = [d for d in out.decisions if d["kind"] == "correct" and d["step"] == 4]
+    assert 1 < len(finals) <= L.LoopLimits().final_corrections

@@ -1,0 +1,77 @@
+"""The run's wiring around the loop: feasible plans, the lumen corridor, the goal, the bench."""
+
+import numpy as np
+import pytest
+
+from navigator import app as A
+from navigator.anatomy import load
+from navigator.anatomy.shapes import straight_tube
+from navigator.imaging.carm import load_carm
+from navigator.registration import Registration
+
+
+@pytest.fixture(scope="module")
+def classic():
+    return load("classic")
+
+
+def test_path_excursion_is_zero_inside_the_lumen_and_the_depth_outside():
+    tube = straight_tube(60.0, 5.0, 400)
+    lo, hi = tube.vertices[:, 2].min(), tube.vertices[:, 2].max()
+    mid = 0.5 * (lo + hi)
+    inside = np.array([[0, 0, mid - 10], [0, 0, mid + 10]], float)
+    through = np.array([[0, 0, mid - 10], [12.0, 0, mid], [0, 0, mid + 10]], float)
+    assert A.path_excursion_mm(tube, inside).max() == pytest.approx(0.0)
+    ex = A.path_excursion_mm(tube, through)
+    assert ex.max() > 5.0  # the bend point lies 12 mm off the axis, 7 mm through the wall
+
+
+def test_plan_leaving_the_lumen_is_replaced_by_a_feasible_one(classic):
+    """Seed 0's classic RCCA plan launches 13.6 mm through tissue: another seed is used."""
+    p = A.make_plan(classic, "RCCA", 0)
+    tried = p.stats["feasibility"]
+    assert tried[0]["seed"] == 0 and tried[0]["excursion_mm"] > A.MAX_EXCURSION_MM
+    assert p.success and p.seed != 0
+    assert A.path_excursion_mm(classic, [n.point for n in p.nodes]).max() <= A.MAX_EXCURSION_MM
+
+
+def test_execution_plan_carries_lumen_centres_and_reaches_on_to_the_target(classic):
+    p = A.make_plan(classic, "LCCA", 0)
+    d = A.execution_plan(p, "steered", [0, -1.0, 0], classic)
+    for n in d["nodes"]:
+        assert len(n["centre"]) == 3 and n["radius_mm"] > 0
+    goal = classic.landmarks["LCCA"][-1]
+    last = np.asarray(d["nodes"][-1]["centre"])
+    assert np.linalg.norm(last - goal) < 1e-6 or d["nodes"][-1]["primitive"] != "approach"
+    assert len(d["steps"]) == len(d["nodes"]) - 1
+    ins = [s["absolute"]["guidewire_insertion_mm"] for s in d["steps"]]
+    assert all(b >= a - 1e-9 for a, b in zip(ins[-5:], ins[-4:]))
+    # the wire always sticks out of the catheter far enough to be seen
+    assert all(s["absolute"]["guidewire_insertion_mm"] - s["absolute"]["catheter_insertion_mm"]
+               >= 10.0 - 1e-9 for s in d["steps"] if s["absolute"]["catheter_insertion_mm"] > 0)
+    # steered "hold" policy: the rolls are not turned by the plan
+    assert {s["absolute"]["guidewire_rotation_deg"] for s in d["steps"]} == {0.0}
+
+
+def test_goal_checker_accepts_the_goal_ball_and_rejects_the_arch(classic):
+    carm = load_carm().centred_on(classic.vertices)
+    reg = Registration(np.eye(3), np.zeros(3))
+    at_goal = A.goal_checker(classic, "RCCA", reg, carm)
+    c, radius = A.goal_sphere(classic, "RCCA")
+    assert 3.0 < radius < 15.0
+    assert at_goal(None, reg.project(carm, c[None])[0])
+    assert A.true_in_goal(classic, "RCCA", c)
+    arch = classic.landmarks["BCA"][0]
+    assert not at_goal(None, reg.project(carm, arch[None])[0])
+    assert not A.true_in_goal(classic, "RCCA", arch)
+    assert not at_goal(None, None)
+
+
+def test_bench_loop_smoke_runs_one_closed_run_and_reports_stage_latency(tmp_path):
+    from navigator.loop_bench import _agg, one_run
+
+    row = one_run("classic", "rcca", 0, "closed", str(tmp_path), max_steps=6)
+    assert row.get("stop") and "error" not in row
+    assert row["stage_ms"]["segment_ms"] > 0 and row["commands"] >= 1
+    agg = _agg([row])
+    assert agg["runs"] == 1 and agg["segment_ms_median"] is not None

@@ -1,0 +1,29 @@
+"""The sample recordings shipped in recordings/ stay readable, analysable and replayable."""
+
+from pathlib import Path
+
+import pytest
+
+from navigator.analysis.cli import run_analysis
+from navigator.recording import Recording
+from navigator.replay import replay
+
+SAMPLES = sorted(p for p in (Path(__file__).resolve().parents[1] / "recordings").iterdir()
+                 if (p / "session.json").exists())
+
+
+def test_every_phantom_has_a_small_sample_recording():
+    phantoms = {Recording.open(p).session["anatomy"]["spec"] for p in SAMPLES}
+    assert phantoms == {"classic", "bovine", "vertebral"}
+    total = sum(f.stat().st_size for p in SAMPLES for f in p.rglob("*") if f.is_file())
+    assert total < 20e6
+
+
+@pytest.mark.parametrize("sample", SAMPLES, ids=[p.name for p in SAMPLES])
+def test_sample_recording_analyses_and_replays_to_the_same_decisions(sample, tmp_path):
+    rec = Recording.open(sample)
+    assert len(list(rec.frames())) > 0
+    out = run_analysis([sample], out=tmp_path)
+    assert out.summary["pooled"]["recordings"] == 1
+    rep = replay(sample)
+    assert rep["decisions"] > 0 and rep["differences"] == []
