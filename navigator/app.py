@@ -370,11 +370,11 @@ def with_approach(d: dict, anatomy, step_mm: float = 3.0) -> dict:
 class _Sinks:
     """Fans loop events and frames out to the recording and the rerun log."""
 
-    def __init__(self, writer, logger, carm, registration, loop_ref: list):
+    def __init__(self, writer, logger, carm, registration, loop_ref: list, clock):
         self.writer, self.logger = writer, logger
         self.carm, self.registration = carm, registration
         self.loop_ref = loop_ref
-        self.t0 = time.monotonic()
+        self.t0 = clock()
         self.true_errors: list[float] = []
         self.last_truth: dict | None = None
         self.frames = 0
@@ -509,8 +509,11 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
             logger.log_plan(node_points(exec_plan), [n["primitive"] for n in exec_plan["nodes"]],
                             tree_points=getattr(tree, "points", None),
                             tree_parents=getattr(tree, "parents", None))
-        sinks = _Sinks(writer, logger, carm, registration, loop_ref)
-        perception = Perception(source, carm, registration, anatomy, on_frame=sinks.frame)
+        # the twin's runs are timed on its simulated clock: the same run gives the same frames
+        clock = twin.now if twin is not None else time.monotonic
+        sinks = _Sinks(writer, logger, carm, registration, loop_ref, clock)
+        perception = Perception(source, carm, registration, anatomy, on_frame=sinks.frame,
+                                clock=clock)
 
         def replan(start_mm, direction):
             try:
@@ -534,7 +537,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               at_goal=goal_checker(anatomy, cfg.target, registration, carm),
                               replan=replan if cfg.closed_loop else None, limits=limits,
                               sink=sinks.event, observable=observability(carm),
-                              node_radius=lambda pts: node_radii(anatomy, pts))
+                              node_radius=lambda pts: node_radii(anatomy, pts), clock=clock)
         loop_ref.append(loop)
         say(f"executing {len(exec_plan['steps'])} steps "
             f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")

@@ -96,7 +96,7 @@ class Observation:
     tip_px: np.ndarray | None = None
     tip_mm: np.ndarray | None = None
     frame_index: int = -1
-    arrival: float = 0.0          # time.monotonic() when the frame arrived
+    arrival: float = 0.0          # time.monotonic() when the frame arrived (real time)
     event: str = ""               # a source event instead of a frame ("lost", "end", ...)
     meta: dict = field(default_factory=dict)
 
@@ -380,12 +380,15 @@ class NavigationLoop:
     plan or None; sink: called with every event dict (recording, rerun); observable:
     (expected_px (2,), axes dict) -> bool, whether the tip can be seen there at all (inside
     the field of view, wire out of the catheter): where not, the step runs open loop.
+    clock: the time decisions are taken on (the frames' clock: monotonic for live sources,
+    the twin's simulated time); wall: real time, for latencies and durations.
     """
 
     def __init__(self, robot, observer: Observer, plan, project: Callable,
                  mm_per_px: float, at_goal: Callable, replan: Callable | None = None,
                  limits: LoopLimits = LoopLimits(), sink: Callable[[dict], None] | None = None,
                  clock: Callable[[], float] = time.monotonic,
+                 wall: Callable[[], float] = time.monotonic,
                  observable: Callable[[np.ndarray, dict], bool] | None = None,
                  node_radius: Callable[[np.ndarray], np.ndarray] | None = None):
         self.observable = observable or (lambda px, axes: True)
@@ -393,6 +396,7 @@ class NavigationLoop:
         self.robot, self.observer, self.project = robot, observer, project
         self.mm_per_px, self.at_goal, self.replan_fn = mm_per_px, at_goal, replan
         self.limits, self.sink, self.clock = limits, sink or (lambda e: None), clock
+        self.wall = wall
         self.state = LoopState()
         self.decisions: list[dict] = []
         self.latencies_ms: list[float] = []
@@ -428,7 +432,7 @@ class NavigationLoop:
 
     def run(self) -> Outcome:
         """Execute until the goal or a stop; the robot is held on every stop but the goal."""
-        t0 = self.clock()
+        t0, w0 = self.clock(), self.wall()
         self.state.last_seen = self.state.last_frame = t0
         self._emit("state", state="executing", steps=len(self.steps))
         stop, reason = STEPS_EXHAUSTED, "plan steps exhausted before the goal"
@@ -448,7 +452,7 @@ class NavigationLoop:
         else:
             self._emit("state", state="goal", reason=reason)
         return Outcome(stop, reason, self.state.step, self.state.corrections,
-                       self.state.replans, self.decisions, self.clock() - t0,
+                       self.state.replans, self.decisions, self.wall() - w0,
                        self.latencies_ms, self.replan_ms, self.state.commands)
 
     def _command(self, axes: dict, move_id: str, arrival: float | None) -> None:
@@ -458,7 +462,7 @@ class NavigationLoop:
 
         st = self.state
         if arrival is not None:
-            self.latencies_ms.append((self.clock() - arrival) * 1e3)
+            self.latencies_ms.append((self.wall() - arrival) * 1e3)
         axes = dict(axes)
         for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):  # limits before sending
             axes[a] = max(axes[a], self.limits.min_insertion_mm)
@@ -531,7 +535,7 @@ class NavigationLoop:
             axes = target_axes(self.steps[st.step], st)
             self._command(axes, f"plan{st.replans}-step{st.step}-c{st.commands}", arrival)
             obs, dec = self._observe_until_decided(self.clock(), k, axes)
-            arrival = obs.arrival or self.clock()
+            arrival = obs.arrival or self.wall()
             if dec.kind in ("goal", "hold"):
                 return dec.stop, dec.reason
             if st.step > st.trouble_step and dec.kind == "continue":
@@ -646,9 +650,9 @@ class NavigationLoop:
             return False
         k = min(st.step + 1, len(self.points) - 1)
         direction = self.points[k] - self.points[max(k - 1, 0)]
-        t0 = self.clock()
+        t0 = self.wall()
         new = self.replan_fn(np.asarray(obs.tip_mm, float), direction)
-        self.replan_ms.append((self.clock() - t0) * 1e3)
+        self.replan_ms.append((self.wall() - t0) * 1e3)
         st.replans += 1
         self._emit("replan", success=new is not None, ms=self.replan_ms[-1],
                    start_mm=list(map(float, obs.tip_mm)))

@@ -37,7 +37,7 @@ def run_cmd(
     seed: int = typer.Option(0, "--seed"),
     twin: str = typer.Option("realistic", "--twin", help="Twin losses: realistic or perfect."),
     open_loop: bool = typer.Option(False, "--open-loop", help="Execute the plan without feedback (the paper's way)."),
-    rotation: str = typer.Option("steered", "--rotation", help="steered or paper (eq. wire_rotation)."),
+    rotation: str = typer.Option("steered", "--rotation", help="steered (catheter backs the wire, roll searched by observation) or paper (the faithful IK of eq. wire_rotation)."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Hold after this many commands."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:

@@ -69,7 +69,8 @@ class Perception:
         if isinstance(item, SourceEvent):
             return Observation(self.clock(), False, event=item.kind,
                                meta={"message": item.message})
-        frame, arrival = item, item.timestamp
+        frame = item
+        arrival = float(frame.meta.get("arrival", frame.timestamp))  # real time
         t0 = time.perf_counter()
         pred_px = None
         if self.tracker.status in ("tracking", "coasting"):

@@ -14,7 +14,7 @@ for execution we compute the roll that points the bend towards where the path tu
 
 - the tool's material frame is parallel-transported (Bishop frame, no twist: a torque-free
   quasi-static wire) from the robot's clamp, where rotation 0 bends the tip towards
-  `zero_bend_direction` (a property of how the tool is loaded: `calibration/rig.toml`),
+  `zero_bend_direction` (how the tool is loaded: `calibration/twin.toml` [rig]),
   along the planned path to the tip at node k, giving the frame normal U_k and tangent T_k;
 - the desired bend direction b_k is the part of (q_ahead - q_k) perpendicular to T_k, with
   q_ahead the first node at least `lookahead_mm` further along the path;

@@ -28,6 +28,7 @@ class TwinSettings:
     seed: int = 0
     speedup: float = 50.0           # simulated controller runs this much faster than real time
     bits: int = 8
+    fps: float = 15.0               # frame rate of the simulated C-arm (sets the twin's clock)
 
 
 class DigitalTwin:
@@ -54,6 +55,12 @@ class DigitalTwin:
         self._axes: tuple | None = None
         self._shapes = None
         self._frame = 0
+        self.sim_time = 0.0
+
+    def now(self) -> float:
+        """The twin's clock (s): advances one frame period per rendered frame, so a run's
+        decisions do not depend on how fast this machine renders and segments."""
+        return self.sim_time
 
     def tool_axes(self) -> AxisPositions:
         """What the motors did (simulator truth), with the pre-inserted length added."""
@@ -105,8 +112,10 @@ class TwinSource(FrameSource):
 
     def read(self, timeout_s: float = 1.0) -> Frame:
         image, truth = self.twin.render()
-        frame = Frame(timestamp=time.monotonic(), image=image,
-                      meta={"index": self.index, "truth": truth, "source": "sim"})
+        self.twin.sim_time += 1.0 / self.twin.settings.fps
+        frame = Frame(timestamp=self.twin.sim_time, image=image,
+                      meta={"index": self.index, "truth": truth, "source": "sim",
+                            "arrival": time.monotonic()})
         self.index += 1
         return frame
 
