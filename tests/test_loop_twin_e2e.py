@@ -105,3 +105,14 @@ def test_source_sim_without_robot_sim_is_refused_clearly():
                                               "--source", "sim", "--robot", "none"])
     assert result.exit_code != 0
     assert "needs --robot sim" in str(result.exception) + result.output
+
+
+def test_twin_runs_are_deterministic_whatever_the_machine_speed():
+    """The twin's clock advances one frame period per frame, so the same run takes the same
+    decisions and sends the same commands even when this machine is slower or busier."""
+    cfg = RunConfig(anatomy="classic", target="rcca", seed=1,
+                    twin=TwinSettings(losses="realistic", speedup=200.0),
+                    limits=replace(LoopLimits(), max_steps=8))
+    a, b = run_navigation(cfg), run_navigation(cfg)
+    assert a.outcome.decisions == b.outcome.decisions
+    assert a.outcome.commands == b.outcome.commands and a.frames == b.frames
