@@ -175,31 +175,6 @@ class RecordingAnalysis:
         return d
 
 
-def _plans(rec: Any) -> dict[int, dict]:
-    plans: dict[int, dict] = {}
-    if rec.session.get("plan"):
-        plans[int(rec.session.get("plan_id", 0))] = rec.session["plan"]
-    for e in rec.events("plan"):
-        if e.get("plan"):
-            plans[int(e.get("plan_id", len(plans)))] = e["plan"]
-    return plans
-
-
-def _plan_nodes(plan: dict, where: str) -> tuple[np.ndarray, list[str]]:
-    nodes = plan.get("nodes")
-    if not nodes:
-        raise InputError(f"{where}: the plan has no 'nodes' (list of {{'point': [x,y,z], "
-                         "'primitive': ...}}); a tracking error needs the planned nodes")
-    try:
-        pts = np.array([n["point"] if isinstance(n, dict) else n for n in nodes], dtype=np.float64)
-    except (KeyError, ValueError, TypeError):
-        raise InputError(f"{where}: plan.nodes must be [{{'point': [x, y, z]}}, ...] in mm") from None
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise InputError(f"{where}: plan.nodes points have shape {pts.shape}, expected (N, 3)")
-    prims = [str(n.get("primitive", "")) if isinstance(n, dict) else "" for n in nodes]
-    return pts, prims
-
-
 def event_kind(e: dict) -> str:
     """An event's kind ("kind", or "type" as the loop's sink writes it)."""
     return str(e.get("kind", e.get("type", "")))
