@@ -106,3 +106,36 @@ def test_prior_tip_picks_the_tip_end_when_no_catheter_is_visible():
         det = segment_wire(img, carm.mm_per_px_at_isocentre, prior_tip_px=prior)
         assert det.found
         assert np.linalg.norm(det.tip_px - truth.centerline_px[end]) < 3.0
+
+
+def _hooked_wire(catheter, carm, straight_mm, bend_r_mm, bend_deg, phi_deg):
+    """(N, 3) guidewire: the catheter's centreline, `straight_mm` straight beyond its tip, then a
+    hook (arc of radius bend_r_mm through bend_deg) bending phi_deg away from the beam axis
+    (0: fully along the beam, so the hook is foreshortened in the image)."""
+    t = catheter[-1] - catheter[-4]
+    t /= np.linalg.norm(t)
+    ed = carm.basis[2] - (carm.basis[2] @ t) * t
+    ed /= np.linalg.norm(ed)
+    ph = np.radians(phi_deg)
+    bend = np.cos(ph) * ed + np.sin(ph) * np.cross(t, ed)
+    s = np.arange(0.5, straight_mm + 1e-9, 0.5)
+    th = np.radians(np.arange(3.0, bend_deg + 1e-9, 3.0))
+    base = catheter[-1] + straight_mm * t
+    arc = base + bend_r_mm * (np.sin(th)[:, None] * t + (1 - np.cos(th))[:, None] * bend)
+    return np.vstack([catheter, catheter[-1] + s[:, None] * t, arc])
+
+
+@pytest.mark.parametrize("phi_deg", [-40.0, 5.0, 40.0])
+def test_hooked_tip_beyond_the_catheter_bending_partly_along_the_beam_is_found(classic, phi_deg):
+    # ~10 mm of wire beyond the catheter (4 mm straight + a 3.5 mm-radius 100 deg hook), 8-9 mm
+    # long in the image; the foreshortened hook reads catheter-wide over part of the wire
+    from navigator.imaging.render import render_frame
+
+    an, carm, _ = classic
+    pose = scenes.tool_pose(scenes.phantom_wire_path("classic", "LCCA"), 260, gap_mm=0.0)
+    gw = _hooked_wire(pose.catheter, carm, 4.0, 3.5, 100.0, phi_deg)
+    img, truth = render_frame(an, carm, gw, pose.catheter, WIRE_014, CATH_5F, noise="medium", seed=3)
+    assert truth.tip_visible
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert det.found, det.reason
+    assert _err_mm(det, truth, carm) < 0.5

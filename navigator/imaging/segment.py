@@ -16,7 +16,8 @@ Classical pipeline (budget: a few ms per 1024 x 1024 frame, one core):
    (inside any catheter >= 4 F, beyond a thin wire): a path end still dark there (t-test
    against the profile noise, and >= 18 % of the centre darkness, and not thinner than the
    other end) is the catheter; both ends catheter, or a catheter-wide path -> "not found";
-   the wire runs from the last catheter-dark sample to the other end, whose tip is refined
+   the wire runs from the last catheter-dark sample (moved distally past a partly wire-like
+   stretch: the radio-opaque wire segment inside the catheter) to the other end, whose tip is refined
    to sub-pixel by the half-contrast crossing along the wire axis. Without a catheter the
    base is the end entering from the image border, else the end away from the prior tip.
 Pixels are (col, row) of the input image.
@@ -548,6 +549,11 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         after = np.concatenate([[0.0], np.cumsum(cf[::-1])])[::-1]
         k_split = int(np.argmin(before + after))
         if k_split < n and float(cf[k_split:].mean()) > p.wire_cath_fraction:
+            # the wire's radio-opaque segment still inside the catheter reads partly wire-like:
+            # the split lands inside the catheter; move it distally to where the rest is clean wire
+            k_split = _clean_wire_start(cf, k_split, p.wire_cath_fraction,
+                                        max(3, int(p.min_wire_mm / (1.5 * mm_per_px))))
+        if k_split < n and float(cf[k_split:].mean()) > p.wire_cath_fraction:
             return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
                                  path, float("nan"), score, "only catheter visible (no clean wire beyond it)",
                                  timings)
@@ -579,6 +585,15 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
                              float("nan"), score, "tip at the image border", timings)
     wire = np.concatenate([wire[:-1], tip[None]])
     return WireDetection(True, tip, wire, tdir, cath_tip, tool, wire_width, score, "", timings)
+
+
+def _clean_wire_start(cf: np.ndarray, k: int, frac: float, min_n: int) -> int:
+    """First index >= k after which at most `frac` of the samples of cf (1: catheter-like) are
+    catheter-like, leaving >= min_n samples; k when there is none."""
+    tail = np.cumsum(cf[::-1])[::-1]                  # catheter-like samples from i to the end
+    cnt = np.arange(len(cf), 0, -1)
+    ok = np.nonzero(tail[k:len(cf) - min_n + 1] <= frac * cnt[k:len(cf) - min_n + 1])[0]
+    return k + int(ok[0]) if len(ok) else k
 
 
 def _refine_tip(grey: np.ndarray, wire: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
