@@ -63,6 +63,8 @@ class LoopLimits:
     move_timeout_s: float = 30.0
     max_replans: int = 5
     max_retries: int = 11          # retract-and-rotate attempts at one trouble spot
+    max_looks: int = 2             # turns of the wire to show a tip hidden along the beam
+    look_roll_deg: float = 90.0
     retract_mm: float = 8.0        # how far behind the last good node a retry pulls back
                                    # both tools (out of the wrong branch's ostium)
     retract_step_mm: float = 5.0   # then further, this much at a time, while the tip is
@@ -105,7 +107,7 @@ class Observation:
 class Decision:
     """One decision of the loop and the inputs it was taken from."""
 
-    kind: str                      # continue | correct | retry | replan | goal | hold
+    kind: str                      # continue | correct | skip | retry | replan | look | goal | hold
     step: int
     reason: str
     deviation_mm: float = float("nan")
@@ -127,6 +129,7 @@ class LoopState:
     replans: int = 0
     corrections: int = 0
     step_corrections: int = 0      # corrections at the current step
+    looks: int = 0                 # wire turns since the tip was last seen
     commands: int = 0
     last_seen: float = 0.0         # monotonic time the tip was last found
     last_frame: float = 0.0        # monotonic time of the last frame
@@ -286,6 +289,10 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
             return Decision("hold", k, f"no frame for {now - state.last_frame:.2f} s"
                             f" ({obs.event or 'timeout'})", stop=NO_FRAME)
         if lost_for > limits.tip_lost_s:
+            if state.looks < limits.max_looks:
+                return Decision("look", k, f"tip not seen for {lost_for:.2f} s: turn the wire "
+                                f"by {limits.look_roll_deg:g} deg to show its tip (look "
+                                f"{state.looks + 1} of {limits.max_looks})")
             return Decision("hold", k, f"tip not seen for {lost_for:.2f} s "
                             f"(limit {limits.tip_lost_s} s)", stop=TIP_LOST)
         return Decision("continue", k, "tip not seen this frame; coasting")
@@ -418,7 +425,7 @@ class NavigationLoop:
         """The state a decision depends on besides the observation (for replay)."""
         st = self.state
         return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections,
-                "step_corrections": st.step_corrections}
+                "step_corrections": st.step_corrections, "looks": st.looks}
 
     def _emit(self, kind: str, **data) -> None:
         self.sink({"type": kind, "t": self.clock(), **data})
@@ -499,6 +506,8 @@ class NavigationLoop:
                 st.last_frame = now
             if obs.found or not expect:
                 st.last_seen = now
+            if obs.found:
+                st.looks = 0
             if not expect and not obs.found and obs.event == "":
                 dec = Decision("continue", k, "tip not observable here (outside the view or "
                                "inside the catheter): open loop")
@@ -545,6 +554,8 @@ class NavigationLoop:
                     st.good_step = st.step
                 st.step += 1
                 st.step_corrections = 0
+            elif dec.kind == "look":
+                self._look(axes)  # the next pass sends the same step, turned
             elif dec.kind == "retry":
                 self._retry(axes)
                 arrival = None  # the retry's own moves came between that frame and the next
@@ -557,6 +568,15 @@ class NavigationLoop:
             elif dec.kind == "replan":
                 if not self._replan(obs, axes):
                     return PLAN_FAILED, "replanning from the observed tip found no path"
+
+    def _look(self, axes: dict) -> None:
+        """The tip is hidden (a hook pointing along the beam looks like the catheter's end):
+        add look_roll_deg to the tools' roll, so the step is sent again turned in place and
+        the tip is looked for anew; the turn stays for the next steps."""
+        st = self.state
+        st.looks += 1
+        st.roll_offset_deg += self.limits.look_roll_deg
+        self._emit("look", attempt=st.looks, roll_offset_deg=st.roll_offset_deg)
 
     def _retry(self, axes: dict) -> None:
         """Closed-loop roll search: pull both tools back `retract_mm` behind where the tip was

@@ -360,3 +360,20 @@ def test_last_step_keeps_correcting_a_lagging_tip_up_to_the_final_budget():
     assert out.stop == L.GOAL
     finals = [d for d in out.decisions if d["kind"] == "correct" and d["step"] == 4]
     assert 1 < len(finals) <= L.LoopLimits().final_corrections
+
+
+def test_a_tip_hidden_along_the_beam_is_shown_by_turning_the_wire_before_holding():
+    """Past z = 6 mm the tip is only visible with the wire turned by +90 deg: the loop turns
+    it (a 'look') instead of holding on a lost tip, and reaches the goal."""
+    clock, robot = Clock(), RollRobot()
+
+    class HiddenUnlessTurned(TipFollowsInsertion):
+        def observe(self, after):
+            self.visible = lambda i: robot.insertion <= 6.0 or abs(robot.rotation - 90.0) < 1e-6
+            return super().observe(after)
+
+    out = make_loop(robot, HiddenUnlessTurned(robot, clock), clock, tip_lost_s=0.3).run()
+    assert out.stop == L.GOAL
+    assert [d["kind"] for d in out.decisions].count("look") == 1
+    assert robot.moves[-1][1].guidewire_rotation_deg == pytest.approx(90.0)
+    assert len({m[0] for m in robot.moves}) == len(robot.moves)
