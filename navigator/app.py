@@ -84,15 +84,6 @@ class RunResult:
         }
 
 
-def view_points(anatomy) -> np.ndarray:
-    """(N, 3) mm: the part of the anatomy an A/P arch view frames (aortic root and above)."""
-    v = anatomy.vertices
-    marks = anatomy.landmarks
-    z0 = float(marks["ascending_aorta"][0][2]) - 10.0 if "ascending_aorta" in marks else v[:, 2].min()
-    sel = v[v[:, 2] >= z0]
-    return sel if len(sel) else v
-
-
 def route_view_points(anatomy, plan, target: str) -> np.ndarray:
     """(N, 3) mm the view is centred on: the planned route from its first contact to the
     target's distal landmark (the loop must see the tip all the way to the goal; framing

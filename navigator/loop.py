@@ -27,7 +27,7 @@ twice in a row; move ids are unique.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
@@ -683,8 +683,3 @@ class NavigationLoop:
         st.step = 0
         self._set_plan(new)
         return True
-
-
-def replace_limits(limits: LoopLimits, **kw) -> LoopLimits:
-    """A copy of `limits` with some fields changed (validated)."""
-    return replace(limits, **kw)

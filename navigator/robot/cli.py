@@ -88,6 +88,14 @@ def _run(port, config, fn):
         robot.close()
 
 
+def _act_then_status(port, config, as_json: bool, action: str) -> None:
+    """Call robot.<action>() and print the status it leaves."""
+    def go(r):
+        getattr(r, action)()
+        _print_status(r.status(), as_json)
+    _run(port, config, go)
+
+
 @robot_app.command("status")
 def status_cmd(port: Optional[str] = PortOpt, config: Optional[Path] = ConfigOpt,
                as_json: bool = JsonOpt) -> None:
@@ -99,30 +107,21 @@ def status_cmd(port: Optional[str] = PortOpt, config: Optional[Path] = ConfigOpt
 def home_cmd(port: Optional[str] = PortOpt, config: Optional[Path] = ConfigOpt,
              as_json: bool = JsonOpt) -> None:
     """Run the homing cycle ($H) and wait until it completes."""
-    def go(r):
-        r.home()
-        _print_status(r.status(), as_json)
-    _run(port, config, go)
+    _act_then_status(port, config, as_json, "home")
 
 
 @robot_app.command("unlock")
 def unlock_cmd(port: Optional[str] = PortOpt, config: Optional[Path] = ConfigOpt,
                as_json: bool = JsonOpt) -> None:
     """Clear an alarm lock ($X). Re-home if the position may have been lost."""
-    def go(r):
-        r.unlock()
-        _print_status(r.status(), as_json)
-    _run(port, config, go)
+    _act_then_status(port, config, as_json, "unlock")
 
 
 @robot_app.command("hold")
 def hold_cmd(port: Optional[str] = PortOpt, config: Optional[Path] = ConfigOpt,
              as_json: bool = JsonOpt) -> None:
     """Feed hold ('!'): decelerate and stop."""
-    def go(r):
-        r.hold()
-        _print_status(r.status(), as_json)
-    _run(port, config, go)
+    _act_then_status(port, config, as_json, "hold")
 
 
 @robot_app.command("resume")
