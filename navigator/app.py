@@ -9,6 +9,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -178,10 +179,22 @@ def observability(carm, min_exposed_mm: float = 8.0, margin_px: float = 10.0):
 
 
 def node_radii(anatomy, points: np.ndarray) -> np.ndarray:
-    """(N,) mm: the local vessel radius at each plan node (on the wall)."""
-    from navigator.anatomy.regions import local_radius
+    """(N,) mm: the local vessel radius at each point (N,3) (`regions.local_radius`: half
+    the chord across the lumen from the nearest wall point), batched on the compiled
+    surface. NaN where the chord meets no wall (an open end)."""
+    from navigator.geometry import closest_points, ray_hits
+    from navigator.planning.planner import context
 
-    return np.array([local_radius(anatomy, p) for p in np.asarray(points, float)])
+    S = context(anatomy).S
+    P = np.asarray(points, float).reshape(-1, 3)
+    if len(P) == 0:
+        return np.zeros(0)
+    Q, face, d = closest_points(S, P)
+    n = np.asarray(anatomy.face_normals, float)[face]
+    inside = (d > 1e-6) & (np.einsum("ij,ij->i", P - Q, n) < 0)  # lumen side of its face
+    U = np.where(inside[:, None], (P - Q) / np.maximum(d, 1e-12)[:, None], -n)
+    t, _f, _q = ray_hits(S, Q, U, skip_faces=face)
+    return np.where(np.isfinite(t), 0.5 * t, np.where(d > 0, d, np.nan))
 
 
 def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
@@ -239,23 +252,48 @@ def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndar
 MAX_EXCURSION_MM = 1.0
 PLAN_ATTEMPTS = 4
 REPLAN_ATTEMPTS = 2
+REPLAN_BUDGET_S = 0.035  # the planner's share of the 50 ms replanning budget
+PLAN_CHUNK = 1000        # iterations grown between two looks at the deadline
+
+
+def plan_by(deadline: float | None, anatomy, target: str, start_point, start_direction,
+            params):
+    """`planner.plan`, grown in chunks of PLAN_CHUNK iterations (the tree continued) until
+    a path, params.max_iterations, or time.perf_counter() passing `deadline` (None: one go)."""
+    from navigator.planning.planner import plan
+
+    if deadline is None:
+        return plan(anatomy, target, start_point, start_direction, params)
+    p, done = None, 0
+    while True:
+        n = min(PLAN_CHUNK, params.max_iterations - done)
+        p = plan(anatomy, target, start_point, start_direction,
+                 replace(params, max_iterations=n), tree=None if p is None else p.tree)
+        done += n
+        if p.success or done >= params.max_iterations or time.perf_counter() >= deadline:
+            return p
 
 
 def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
-              max_iterations: int = 60_000, attempts: int = PLAN_ATTEMPTS):
+              max_iterations: int = 60_000, attempts: int = PLAN_ATTEMPTS,
+              budget_s: float | None = None):
     """The shortest of the planner's plans for seeds seed + 7919 i (i < attempts) whose
     segments stay inside the lumen (within MAX_EXCURSION_MM): RRT paths wander, and a rod
     pushed from the groin follows the shortest route far better than a detour over the
     arch's walls. If none passes, the least bad one with `success` False. Every tried seed
-    (excursion, length) is in `plan.stats["feasibility"]`."""
-    from navigator.planning.planner import PlannerParams, plan
+    (excursion, length) is in `plan.stats["feasibility"]`. budget_s: stop trying (and
+    growing) once this much wall time has passed (replanning)."""
+    from navigator.planning.planner import PlannerParams
 
+    deadline = None if budget_s is None else time.perf_counter() + budget_s
     tried, best, worst_ok = [], None, None    # best: (length, plan); worst_ok: (excursion, plan)
     p = None
     for i in range(max(1, attempts)):
+        if i > 0 and deadline is not None and time.perf_counter() >= deadline:
+            break
         s = seed + 7919 * i
-        p = plan(anatomy, target, start_point, start_direction,
-                 PlannerParams(seed=s, max_iterations=max_iterations))
+        p = plan_by(deadline, anatomy, target, start_point, start_direction,
+                    PlannerParams(seed=s, max_iterations=max_iterations))
         if not p.success:
             tried.append({"seed": s, "success": False})
             continue
@@ -370,6 +408,7 @@ class _Sinks:
         self.last_truth: dict | None = None
         self.frames = 0
         self.stage_ms: dict[str, list] = {}
+        self.pending: list[tuple] = []
 
     def event(self, ev: dict) -> None:
         if self.writer is not None:
@@ -389,8 +428,9 @@ class _Sinks:
             self.logger.log_axes(ev["t"] - self.t0, command=ev["axes"])
 
     def frame(self, frame, det, track, tip_mm, timings) -> None:
+        """Take a frame's results; the recording and rerun work waits for `drain` (after
+        the next command is sent: it must not delay the command)."""
         loop = self.loop_ref[0] if self.loop_ref else None
-        t = frame.timestamp - self.t0
         truth = frame.meta.get("truth")
         node = None if loop is None else loop.state.step + 1
         for k, v in timings.items():
@@ -401,29 +441,62 @@ class _Sinks:
             self.true_errors.append(float(np.linalg.norm(truth["guidewire_tip"] - contact)))
             self.last_truth = truth
         self.frames += 1
+        tracker = {"state": track.status, "tip_px": track.position.tolist(),
+                   "tip_mm": None if tip_mm is None else list(map(float, tip_mm)),
+                   "cov_px2": track.covariance.tolist()}
+        self.later(self._log_frame, frame, det, tracker, tip_mm, timings, node, self.frames,
+                   0 if loop is None else loop.state.replans,
+                   None if loop is None else loop.points_px)
+
+    def later(self, fn: Callable, *args) -> None:
+        """Queue recording/logging work for the next `drain` (kept in order)."""
+        self.pending.append((fn, args))
+
+    def drain(self) -> None:
+        """Do the work queued since the last drain, in order."""
+        while self.pending:
+            fn, args = self.pending.pop(0)
+            fn(*args)
+
+    def _log_frame(self, frame, det, tracker, tip_mm, timings, node, n, plan_id,
+                   plan_px) -> None:
+        t = frame.timestamp - self.t0
+        truth = frame.meta.get("truth")
+        index = frame.meta.get("index", n)
         if self.writer is not None:
             from navigator.recording import frame_event
 
-            rel = self.writer.write_frame(frame.meta.get("index", self.frames), frame.timestamp,
-                                          frame.image)
-            tracker = {"state": track.status, "tip_px": track.position.tolist(),
-                       "tip_mm": None if tip_mm is None else list(map(float, tip_mm)),
-                       "cov_px2": track.covariance.tolist()}
+            rel = self.writer.write_frame(index, frame.timestamp, frame.image)
             self.writer.append_event(frame_event(
-                frame.meta.get("index", self.frames), frame.timestamp, frame=rel, detection=det,
-                tracker=tracker, plan_id=0 if loop is None else loop.state.replans,
-                node_index=node, latency_ms=timings,
-                truth=None if truth is None else truth_json(truth)))
+                index, frame.timestamp, frame=rel, detection=det, tracker=tracker,
+                plan_id=plan_id, node_index=node, latency_ms=timings,
+                truth=None if truth is None else truth_json(truth),
+                after_motion=frame.meta.get("after_motion")))
         if self.logger is not None:
-            plan_px = None if loop is None else loop.points_px
-            self.logger.log_frame(t, frame.image, detection=det, plan_px=plan_px,
-                                  frame=self.frames,
+            self.logger.log_frame(t, frame.image, detection=det, plan_px=plan_px, frame=n,
                                   truth_px=None if truth is None else truth.get("centerline_px"))
-            self.logger.log_latency(t, timings, frame=self.frames)
+            self.logger.log_latency(t, timings, frame=n)
             if tip_mm is not None:
-                self.logger.log_tip(t, tip_mm, None, frame=self.frames)
+                self.logger.log_tip(t, tip_mm, None, frame=n)
             if truth is not None:
-                self.logger.log_true_wire(t, truth["guidewire"], truth["catheter"], frame=self.frames)
+                self.logger.log_true_wire(t, truth["guidewire"], truth["catheter"], frame=n)
+
+
+def warm_up_perception(carm) -> None:
+    """Segment two synthetic frames of the detector's size (no wire; a catheter with a wire
+    beyond it) so compiled kernels load before the first real frame is timed."""
+    import cv2
+
+    from navigator.imaging.segment import segment_wire
+
+    w, h = carm.detector_px
+    mmpp = float(carm.mm_per_px_at_isocentre)
+    img = np.full((h, w), 40000, np.uint16)
+    segment_wire(img, mmpp)
+    r = lambda mm: max(1, int(round(mm / mmpp / 2)))  # noqa: E731 (px radius of a tool)
+    cv2.line(img, (w // 2, h - 1), (w // 2, h // 2), 12000, 2 * r(2.0))
+    cv2.line(img, (w // 2, h // 2), (w // 2 + w // 10, h // 3), 20000, 2 * r(0.9))
+    segment_wire(img, mmpp)
 
 
 def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
@@ -467,7 +540,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         robot, source = open_robot(cfg.robot), open_source(cfg.source)
         zero_bend = load_twin_params("perfect").zero_bend_direction
     exec_plan = execution_plan(plan0, cfg.rotation, zero_bend, anatomy)
-    writer = logger = None
+    writer = logger = sinks = None
     loop_ref: list = []
     try:
         robot.connect()
@@ -505,20 +578,27 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         sinks = _Sinks(writer, logger, carm, registration, loop_ref, clock)
         perception = Perception(source, carm, registration, anatomy, on_frame=sinks.frame,
                                 clock=clock)
+        warm_up_perception(carm)
 
         def replan(start_mm, direction):
             try:
-                # two seeds at most: the replan budget is 50 ms
+                # two seeds at most, within REPLAN_BUDGET_S: the replan budget is 50 ms
                 p = make_plan(anatomy, cfg.target, cfg.seed + 1, inside_point(anatomy, start_mm),
-                              direction, cfg.replan_iterations, attempts=REPLAN_ATTEMPTS)
+                              direction, cfg.replan_iterations, attempts=REPLAN_ATTEMPTS,
+                              budget_s=REPLAN_BUDGET_S)
             except InputError:
                 return None
             if not p.success:
                 return None
             new = execution_plan(p, cfg.rotation, zero_bend, anatomy)
-            if writer is not None:
-                writer.append_event({"kind": "plan", "plan_id": loop_ref[0].state.replans + 1,
-                                     "plan": new})
+            plan_id = loop_ref[0].state.replans + 1
+            if writer is not None:  # queued: the replan's budget is the command's
+                sinks.later(writer.append_event, {"kind": "plan", "plan_id": plan_id,
+                                                  "plan": new})
+            if logger is not None:
+                sinks.later(logger.log_plan, node_points(new),
+                            [n["primitive"] for n in new["nodes"]], None, None,
+                            clock() - sinks.t0, plan_id)
             return new
 
         limits = cfg.limits if cfg.closed_loop else OPEN_LOOP
@@ -528,7 +608,8 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               at_goal=goal_checker(anatomy, cfg.target, registration, carm),
                               replan=replan if cfg.closed_loop else None, limits=limits,
                               sink=sinks.event, observable=observability(carm),
-                              node_radius=lambda pts: node_radii(anatomy, pts), clock=clock)
+                              node_radius=lambda pts: node_radii(anatomy, pts), clock=clock,
+                              idle=sinks.drain)
         loop_ref.append(loop)
         say(f"executing {len(exec_plan['steps'])} steps "
             f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")
@@ -549,6 +630,8 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
             writer.update_session({"outcome": result.summary()})
         return result
     finally:
+        if sinks is not None:
+            sinks.drain()
         if logger is not None:
             logger.close()
         if writer is not None:

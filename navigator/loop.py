@@ -78,8 +78,12 @@ class LoopLimits:
     correction_gain: float = 0.6   # fraction of the along-path lag corrected at once
     corrections_per_step: int = 1  # then the loop moves on (a lag that one correction does
                                    # not remove is the route's length, not slip)
-    final_corrections: int = 6     # at the last step: the tip still lags (slip, a longer
+    final_corrections: int = 12    # at the last step: the tip still lags (slip, a longer
                                    # route than planned) and the goal lies just ahead
+    stall_mm: float = 25.0         # wire fed beyond what the tip advanced along the route
+                                   # since it was last on schedule: the tip stalls (its hook
+                                   # caught, the wire buckling behind it): retract and rotate
+                                   # instead of pushing on; hold once the retries are spent
     max_steps: int = 400           # commands sent, corrections included
     min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
                                    # the robot's travel starts there and it refuses below)
@@ -114,6 +118,8 @@ class Decision:
     shortfall_mm: float = 0.0      # along-path lag of the tip behind the plan (+: behind)
     stop: str = ""                 # a STOP_REASONS entry when kind is goal or hold
     node: int = -1                 # skip: the node the tip has reached
+    lag_mm: float = float("nan")   # the along-path lag as observed (correct: before the gain)
+    stall_mm: float = 0.0          # retry on a stalled tip: inserted without advancing it
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -129,6 +135,8 @@ class LoopState:
     replans: int = 0
     corrections: int = 0
     step_corrections: int = 0      # corrections at the current step
+    feed_mm: float = 0.0           # guidewire insertion sent since the stall window opened
+    window_arc_mm: float = float("nan")  # the tip's place along the route then (nan: closed)
     looks: int = 0                 # wire turns since the tip was last seen
     commands: int = 0
     last_seen: float = 0.0         # monotonic time the tip was last found
@@ -235,6 +243,13 @@ def along_path_shortfall_px(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> 
     return s_k - s_tip
 
 
+def tip_arc_mm(path_px: np.ndarray, k: int, lag_mm: float, mm_per_px: float) -> float:
+    """The tip's place along the projected route (mm from its first node): node k's arc
+    length less the tip's lag behind it."""
+    P = np.asarray(path_px, float)[: k + 1]
+    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum()) * mm_per_px - lag_mm
+
+
 def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
     """The node (index) the tip's image has reached: the last node at or behind the tip's
     place along the projected path, searched from k - 1 to k + SHORTFALL_WINDOW."""
@@ -324,6 +339,17 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                             f"{state.replans} replans", dev, short, stop=DEVIATION)
         return Decision("replan", k, f"tip {side:.2f} mm beside the route (corridor "
                         f"{tol:.1f} mm)", dev, short)
+    arc_mm = tip_arc_mm(path_px, k, short, mm_per_px) if path_px is not None else float("nan")
+    buckled = state.feed_mm - (arc_mm - state.window_arc_mm)  # nan: no window open
+    if buckled > limits.stall_mm and short > limits.correct_mm:
+        stall = (f"tip stalls: {state.feed_mm:.1f} mm of wire fed, the tip advanced "
+                 f"{arc_mm - state.window_arc_mm:.1f} mm")
+        if state.retries >= limits.max_retries:  # never push a caught wire on and on
+            return Decision("hold", k, f"{stall} after {state.retries} retries: the wire does "
+                            "not advance (caught or buckling)", dev, short, stop=DEVIATION,
+                            lag_mm=short)
+        return Decision("retry", k, f"{stall}: retract and rotate (attempt {state.retries + 1}"
+                        f" of {limits.max_retries})", dev, short, lag_mm=short, stall_mm=buckled)
     # a tip ahead is never pulled back (that loses the gained route): when it has passed
     # later nodes, the remaining steps are re-issued from there (skip)
     if short < -limits.skip_mm and path_px is not None and not last_step:
@@ -335,10 +361,11 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     if short > limits.correct_mm and state.step_corrections < budget:
         if state.corrections >= limits.max_corrections:
             return Decision("hold", k, "too many corrections", dev, short, stop=DEVIATION)
+        lag = short
         short = float(np.clip(limits.correction_gain * short, -limits.max_correction_mm,
                               limits.max_correction_mm))
         return Decision("correct", k, f"tip {dev:.2f} mm off, {short:+.2f} mm along the path",
-                        dev, short)
+                        dev, short, lag_mm=lag)
     if last_step:
         return Decision("continue", k, "last step done, tip not yet at the goal", dev, short)
     return Decision("continue", k, f"tip {dev:.2f} mm from node {k}, in the route's corridor",
@@ -388,7 +415,9 @@ class NavigationLoop:
     (expected_px (2,), axes dict) -> bool, whether the tip can be seen there at all (inside
     the field of view, wire out of the catheter): where not, the step runs open loop.
     clock: the time decisions are taken on (the frames' clock: monotonic for live sources,
-    the twin's simulated time); wall: real time, for latencies and durations.
+    the twin's simulated time); wall: real time, for latencies and durations. idle: work
+    that must not delay a command (writing and logging frames), called after each move is
+    sent, while the robot moves, and once at the end.
     """
 
     def __init__(self, robot, observer: Observer, plan, project: Callable,
@@ -397,7 +426,9 @@ class NavigationLoop:
                  clock: Callable[[], float] = time.monotonic,
                  wall: Callable[[], float] = time.monotonic,
                  observable: Callable[[np.ndarray, dict], bool] | None = None,
-                 node_radius: Callable[[np.ndarray], np.ndarray] | None = None):
+                 node_radius: Callable[[np.ndarray], np.ndarray] | None = None,
+                 idle: Callable[[], None] | None = None):
+        self.idle = idle or (lambda: None)
         self.observable = observable or (lambda px, axes: True)
         self.node_radius = node_radius or (lambda pts: np.zeros(len(pts)))
         self.robot, self.observer, self.project = robot, observer, project
@@ -425,7 +456,8 @@ class NavigationLoop:
         """The state a decision depends on besides the observation (for replay)."""
         st = self.state
         return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections,
-                "step_corrections": st.step_corrections, "looks": st.looks}
+                "step_corrections": st.step_corrections, "looks": st.looks,
+                "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm}
 
     def _emit(self, kind: str, **data) -> None:
         self.sink({"type": kind, "t": self.clock(), **data})
@@ -458,6 +490,7 @@ class NavigationLoop:
             self._hold(stop, reason)
         else:
             self._emit("state", state="goal", reason=reason)
+        self.idle()
         return Outcome(stop, reason, self.state.step, self.state.corrections,
                        self.state.replans, self.decisions, self.wall() - w0,
                        self.latencies_ms, self.replan_ms, self.state.commands)
@@ -477,6 +510,7 @@ class NavigationLoop:
         if all(abs(axes[a] - prev[a]) < 1e-6 for a in AXES) and st.last_axes is not None:
             self._emit("skipped", move_id=move_id, reason="same target as the last move")
             return
+        st.feed_mm += axes["guidewire_insertion_mm"] - prev["guidewire_insertion_mm"]
         turn = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_deg"))
         push = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_mm"))
         parts = max(1, int(np.ceil(turn / self.limits.max_rotation_step_deg)),
@@ -488,6 +522,7 @@ class NavigationLoop:
                        latency_ms=self.latencies_ms[-1] if arrival is not None else None)
             self.robot.move(AxisPositions(**target), mid)
             st.commands += 1
+            self.idle()
             self.robot.wait_idle(self.limits.move_timeout_s)
         st.last_axes = dict(axes)
 
@@ -557,6 +592,7 @@ class NavigationLoop:
             elif dec.kind == "look":
                 self._look(axes)  # the next pass sends the same step, turned
             elif dec.kind == "retry":
+                st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
                 self._retry(axes)
                 arrival = None  # the retry's own moves came between that frame and the next
             elif dec.kind == "skip":
@@ -568,6 +604,22 @@ class NavigationLoop:
             elif dec.kind == "replan":
                 if not self._replan(obs, axes):
                     return PLAN_FAILED, "replanning from the observed tip found no path"
+            self._stall_window(obs, dec, k)
+
+    def _stall_window(self, obs: Observation, dec: Decision, k: int) -> None:
+        """The window over which fed wire is compared with the tip's advance (stall_mm): it
+        restarts wherever the tip is seen on schedule or has skipped ahead, and closes on a
+        retry, replan or look (reopened at the next tip seen)."""
+        st = self.state
+        if dec.kind in ("retry", "replan", "look"):
+            st.window_arc_mm, st.feed_mm = float("nan"), 0.0
+            return
+        on_time = dec.kind == "continue" and abs(dec.shortfall_mm) <= self.limits.correct_mm
+        if obs.found and obs.tip_px is not None and (
+                on_time or dec.kind == "skip" or not np.isfinite(st.window_arc_mm)):
+            lag = along_path_shortfall_px(obs.tip_px, self.points_px, k) * self.mm_per_px
+            st.window_arc_mm = tip_arc_mm(self.points_px, k, lag, self.mm_per_px)
+            st.feed_mm = 0.0
 
     def _look(self, axes: dict) -> None:
         """The tip is hidden (a hook pointing along the beam looks like the catheter's end):
@@ -577,6 +629,23 @@ class NavigationLoop:
         st.looks += 1
         st.roll_offset_deg += self.limits.look_roll_deg
         self._emit("look", attempt=st.looks, roll_offset_deg=st.roll_offset_deg)
+
+    def _back_axes(self, axes: dict) -> dict:
+        """The target `retract_mm` behind the last step whose tip was in the route (both
+        tools when the catheter follows), at the rolls the tools have now."""
+        st, lim = self.state, self.limits
+        g, floor = st.good_step, lim.min_insertion_mm
+        back = target_axes(self.steps[g], st) if g >= 0 else dict(axes)
+        back["guidewire_insertion_mm"] = max(back["guidewire_insertion_mm"] - lim.retract_mm, floor)
+        if st.catheter_follows:
+            back["catheter_insertion_mm"] = max(back["catheter_insertion_mm"] - lim.retract_mm,
+                                                st.base["catheter_insertion_mm"], floor)
+        back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],
+                                            back["guidewire_insertion_mm"])
+        prev = st.last_axes or axes
+        for a in ("guidewire_rotation_deg", "catheter_rotation_deg"):
+            back[a] = prev[a]
+        return back
 
     def _retry(self, axes: dict) -> None:
         """Closed-loop roll search: pull both tools back `retract_mm` behind where the tip was
@@ -591,17 +660,7 @@ class NavigationLoop:
         st.roll_offset_deg = st.search_base_deg + RETRY_ROLLS_DEG[st.retries % len(RETRY_ROLLS_DEG)]
         st.retries += 1
         g = st.good_step
-        back = target_axes(self.steps[g], st) if g >= 0 else dict(axes)
-        floor = lim.min_insertion_mm
-        back["guidewire_insertion_mm"] = max(back["guidewire_insertion_mm"] - lim.retract_mm, floor)
-        if st.catheter_follows:
-            back["catheter_insertion_mm"] = max(back["catheter_insertion_mm"] - lim.retract_mm,
-                                                st.base["catheter_insertion_mm"], floor)
-        back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],
-                                            back["guidewire_insertion_mm"])
-        prev = st.last_axes or axes
-        for a in ("guidewire_rotation_deg", "catheter_rotation_deg"):
-            back[a] = prev[a]
+        back = self._back_axes(axes)
         self._emit("retry", attempt=st.retries, roll_offset_deg=st.roll_offset_deg,
                    back_to_step=g, retract_mm=lim.retract_mm)
         self._command(back, f"plan{st.replans}-retry{st.retries}-back-c{st.commands}", None)
@@ -664,11 +723,26 @@ class NavigationLoop:
         return back
 
     def _replan(self, obs: Observation, axes: dict) -> bool:
-        """Plan again from the observed tip; the new plan's steps start at the current axes."""
+        """Plan again from the observed tip; when no route leaves from there (a tip inside a
+        wrong branch), pull the tools back into the route (as a retry does) and plan again
+        from the tip seen there. The new plan's steps start at the axes it was planned at."""
+        st = self.state
+        if self._replan_from(obs, axes, st.step + 1):
+            return True
+        if self.replan_fn is None or st.good_step < 0 or st.replans >= self.limits.max_replans:
+            return False
+        back = self._back_axes(axes)
+        self._command(back, f"plan{st.replans}-replan-back-c{st.commands}", None)
+        back = self._retract_into_route(back)
+        again = self.observer.observe(after=self.clock())
+        return bool(again.found) and self._replan_from(again, back, st.good_step + 1)
+
+    def _replan_from(self, obs: Observation, axes: dict, k: int) -> bool:
+        """Plan from the observed tip along the route's direction at node k."""
         st = self.state
         if self.replan_fn is None or obs.tip_mm is None:
             return False
-        k = min(st.step + 1, len(self.points) - 1)
+        k = int(np.clip(k, 1, len(self.points) - 1))
         direction = self.points[k] - self.points[max(k - 1, 0)]
         t0 = self.wall()
         new = self.replan_fn(np.asarray(obs.tip_mm, float), direction)
@@ -681,5 +755,6 @@ class NavigationLoop:
         st.base = {a: axes[a] for a in AXES}
         st.base["guidewire_insertion_mm"] -= st.insertion_offset_mm
         st.step = 0
+        st.step_corrections = 0
         self._set_plan(new)
         return True

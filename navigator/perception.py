@@ -25,6 +25,7 @@ class PerceptionSettings:
     lost_after_s: float = 1.0
     read_timeout_s: float = 1.0
     max_stale_frames: int = 30
+    motion_std_px: float = 40.0   # tip jump expected across one commanded motion (~8 mm)
 
 
 class Perception:
@@ -32,11 +33,15 @@ class Perception:
 
     carm: the C-arm model; registration: anatomy -> C-arm world; anatomy: for the wall
     crossings of the back-projected ray; on_frame(frame, detection, track, tip_mm, timings).
+    The first frame after a new `after` (a motion ended) is marked frame.meta["after_motion"]
+    and the tracker expects a jump there (`TipTracker.maneuver`); motion_of(frame) -> bool
+    overrides that inference (replay reads the recorded mark).
     """
 
     def __init__(self, source, carm, registration, anatomy, *,
                  settings: PerceptionSettings = PerceptionSettings(),
-                 on_frame: Callable | None = None, clock: Callable[[], float] = time.monotonic):
+                 on_frame: Callable | None = None, clock: Callable[[], float] = time.monotonic,
+                 motion_of: Callable | None = None):
         from navigator.registration import WallRayCaster
         from navigator.tracking import TipTracker
 
@@ -49,6 +54,8 @@ class Perception:
                                   lost_after_s=settings.lost_after_s)
         self.last_tip_mm: np.ndarray | None = None
         self.frames = 0
+        self.motion_of = motion_of
+        self._after = -float("inf")
 
     def _read(self, after: float):
         """The next frame that arrived after `after`, or a SourceEvent."""
@@ -71,7 +78,12 @@ class Perception:
                                meta={"message": item.message})
         frame = item
         arrival = float(frame.meta.get("arrival", frame.timestamp))  # real time
+        moved = after > self._after if self.motion_of is None else bool(self.motion_of(frame))
+        self._after = max(self._after, after)
+        frame.meta["after_motion"] = moved
         t0 = time.perf_counter()
+        if moved:
+            self.tracker.maneuver(self.settings.motion_std_px)
         pred_px = None
         if self.tracker.status in ("tracking", "coasting"):
             pred_px, _ = self.tracker.predict(frame.timestamp)

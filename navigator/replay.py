@@ -31,6 +31,11 @@ def _plans(rec) -> dict[int, dict]:
     return plans
 
 
+def recorded_motion(frame) -> bool:
+    """Whether the recorded frame was the first after a motion (its event's mark)."""
+    return bool((frame.meta.get("event") or {}).get("after_motion", False))
+
+
 def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None = None) -> dict:
     """{"decisions", "agree", "differences": [...]} for a recording made by `run`/`demo`."""
     from navigator.anatomy import load
@@ -64,7 +69,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
     logger = RunLogger(rrd) if rrd is not None else None
     mmpp = float(carm.mm_per_px_at_isocentre)
     at_goal = goal_checker(anatomy, s.get("target", "RCCA"), registration, carm)
-    perception = Perception(rec.source(realtime), carm, registration, anatomy)
+    perception = Perception(rec.source(realtime), carm, registration, anatomy,
+                            motion_of=recorded_motion)
     state = LoopState()
     diffs, agree, first = [], 0, True
     while True:
@@ -83,7 +89,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
         for ev in by_frame.get(obs.frame_index, []):
             want = ev["decision"]
             for key, val in (ev.get("state") or {}).items():
-                setattr(state, key, int(val))
+                kind = type(getattr(state, key))
+                setattr(state, key, kind(val) if val is not None else kind("nan"))
             k = int(want["step"])
             plan = plans.get(frame_plan.get(obs.frame_index, 0), plans[0])
             pts = node_centres(plan)

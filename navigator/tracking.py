@@ -141,6 +141,19 @@ class TipTracker:
         self.history.append(_Step(t, self._kf.x.copy(), self._kf.P.copy(), F, Q, accepted))
         return self._state(t, accepted, m2)
 
+    def maneuver(self, jump_std: float) -> None:
+        """A commanded motion ended since the last update: the tip may have jumped (std
+        jump_std, px or mm) and is at rest again. Widens the position covariance (so the
+        gate lets the jump through) and zeroes the velocity; no-op before a track."""
+        if self._kf is None or self._lost:
+            return
+        d = self.dim
+        P = np.zeros_like(self._kf.P)
+        P[:d, :d] = self._kf.P[:d, :d] + jump_std ** 2 * np.eye(d)
+        P[d:, d:] = self.meas_std ** 2 * np.eye(d)
+        self._kf.P = P
+        self._kf.x[d:] = 0.0
+
     def _state(self, t: float, accepted: bool, m2: float) -> TrackState:
         d = self.dim
         if self._kf is None:

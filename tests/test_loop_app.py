@@ -26,6 +26,24 @@ def test_path_excursion_is_zero_inside_the_lumen_and_the_depth_outside():
     assert ex.max() > 5.0  # the bend point lies 12 mm off the axis, 7 mm through the wall
 
 
+def test_node_radii_match_local_radius_on_a_tube_and_the_phantom(classic):
+    """The batched radii are regions.local_radius (same chord), on the wall and in the lumen."""
+    from navigator.anatomy.regions import local_radius
+
+    tube = straight_tube(60.0, 5.0, 2000)
+    lo, hi = tube.vertices[:, 2].min(), tube.vertices[:, 2].max()
+    z = np.linspace(lo + 10, hi - 10, 7)
+    P = np.c_[np.linspace(-4, 4, 7), np.zeros(7), z]
+    assert np.allclose(A.node_radii(tube, P), 5.0, atol=0.1)
+    p = A.make_plan(classic, "LCCA", 0)
+    pts = np.array([n.point for n in p.nodes])
+    got = A.node_radii(classic, pts)
+    ref = np.array([local_radius(classic, q) for q in pts])
+    # the nearest face of a point on an edge may differ (a tie): nearly all agree exactly
+    assert np.mean(np.isclose(got, ref, atol=1e-6)) > 0.9
+    assert np.nanmax(np.abs(got - ref)) < 1.5
+
+
 def test_plan_leaving_the_lumen_is_replaced_by_a_feasible_one(classic):
     """Seed 0's classic RCCA plan launches 13.6 mm through tissue: another seed is used."""
     p = A.make_plan(classic, "RCCA", 0)
@@ -75,3 +93,32 @@ def test_bench_loop_smoke_runs_one_closed_run_and_reports_stage_latency(tmp_path
     assert row["stage_ms"]["segment_ms"] > 0 and row["commands"] >= 1
     agg = _agg([row])
     assert agg["runs"] == 1 and agg["segment_ms_median"] is not None
+
+
+def test_perception_marks_the_first_frame_after_each_motion_and_replay_reads_the_mark():
+    from navigator.imaging.sources import Frame
+    from navigator.perception import Perception
+    from navigator.replay import recorded_motion
+
+    class Blank:
+        t = 0.0
+
+        def read(self, timeout_s=1.0):
+            self.t += 0.1
+            return Frame(self.t, np.full((64, 64), 200, np.uint8), {"index": int(self.t * 10)})
+
+    seen = []
+    tube = straight_tube(60.0, 5.0, 400)
+    p = Perception(Blank(), load_carm(), Registration(np.eye(3), np.zeros(3)), tube,
+                   on_frame=lambda f, *a: seen.append(f.meta["after_motion"]))
+    for after in (0.05, 0.05, 0.25, 0.25):
+        p.observe(after)
+    assert seen == [True, False, True, False]
+    replayed = Perception(Blank(), load_carm(), Registration(np.eye(3), np.zeros(3)), tube,
+                          motion_of=lambda f: f.meta["index"] == 2, on_frame=lambda f, *a:
+                          seen.append(f.meta["after_motion"]))
+    for _ in range(3):
+        replayed.observe(-np.inf)
+    assert seen[-3:] == [False, True, False]
+    assert recorded_motion(Frame(0.0, None, {"event": {"after_motion": True}}))
+    assert not recorded_motion(Frame(0.0, None, {"event": None}))

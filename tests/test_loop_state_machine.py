@@ -175,6 +175,36 @@ def test_replan_that_finds_nothing_stops_with_plan_failed():
     assert out.stop == L.PLAN_FAILED and robot.held
 
 
+def test_replan_inside_a_wrong_branch_pulls_back_into_the_route_and_plans_from_there():
+    """Past z = 6 mm the tip goes 4 mm sideways (a wrong branch) where no route starts: the
+    loop pulls the tools back into the route and plans from the tip seen there."""
+    clock, robot = Clock(), FakeRobot()
+
+    class WrongBranch(TipFollowsInsertion):
+        def observe(self, after):
+            self.lateral = 4.0 if robot.insertion > 6.0 and not calls else 0.0
+            return super().observe(after)
+
+    calls, starts = [], []
+
+    def replan(start_mm, direction):
+        starts.append(start_mm.copy())
+        if abs(start_mm[0]) > 1.0:
+            return None  # from inside the branch: no route
+        calls.append(1)
+        plan = straight_plan(n=int(round((20.0 - start_mm[2]) / 4.0)) + 1)  # on to z = 20
+        for n in plan["nodes"]:
+            n["point"][2] += start_mm[2]
+        return plan
+
+    out = make_loop(robot, WrongBranch(robot, clock), clock, replan=replan,
+                    plan=straight_plan(n=6, step_mm=4.0), max_retries=0, retract_mm=4.0).run()
+    assert out.stop == L.GOAL and out.replans == 2
+    assert abs(starts[0][0]) > 1.0 and abs(starts[1][0]) < 1e-9
+    assert any("replan-back" in m[0] for m in robot.moves)
+    assert len({m[0] for m in robot.moves}) == len(robot.moves)
+
+
 def test_plan_exhausted_without_goal_holds():
     clock, robot = Clock(), FakeRobot()
     plan = straight_plan()
@@ -377,3 +407,58 @@ def test_a_tip_hidden_along_the_beam_is_shown_by_turning_the_wire_before_holding
     assert [d["kind"] for d in out.decisions].count("look") == 1
     assert robot.moves[-1][1].guidewire_rotation_deg == pytest.approx(90.0)
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
+
+
+class CaughtTip(TipFollowsInsertion):
+    """The tip stops at z = `stop_mm` (caught on the wall, the wire buckling behind it)
+    unless the wire is rolled by `free` deg; then it follows the insertion again."""
+
+    stop_mm, free = 14.0, None
+
+    def observe(self, after):
+        obs = super().observe(after)
+        if obs.found and (self.free is None or abs(self.robot.rotation - self.free) > 1e-6):
+            tip = obs.tip_mm.copy()
+            tip[2] = min(tip[2], self.stop_mm)
+            return L.Observation(obs.timestamp, True, project(tip)[0], tip, obs.frame_index,
+                                 obs.arrival)
+        return obs
+
+
+def test_a_stalled_tip_is_retracted_and_rotated_and_its_useless_insertion_taken_back():
+    clock, robot = Clock(), RollRobot()
+    obs = CaughtTip(robot, clock)
+    obs.free = 15.0  # the first roll the search tries
+    out = make_loop(robot, obs, clock, correct_mm=0.5, stall_mm=3.0).run()
+    assert out.stop == L.GOAL
+    kinds = [d["kind"] for d in out.decisions]
+    stall = next(d for d in out.decisions if d["kind"] == "retry")
+    assert stall["reason"].startswith("tip stalls") and stall["stall_mm"] > 0
+    assert kinds.index("retry") > kinds.index("correct")
+    # the buckled length was taken back: the goal is reached without the stalled pushes
+    assert robot.moves[-1][1].guidewire_insertion_mm < 16.0 + 1.0
+    assert len({m[0] for m in robot.moves}) == len(robot.moves)
+
+
+def test_a_tip_that_never_advances_holds_once_the_retries_are_spent():
+    clock, robot = Clock(), RollRobot()
+    out = make_loop(robot, CaughtTip(robot, clock), clock, correct_mm=0.5, max_retries=3,
+                    stall_mm=3.0).run()
+    assert out.stop == L.DEVIATION and "does not advance" in out.reason
+    assert robot.held
+    assert [d["kind"] for d in out.decisions].count("retry") == 3
+    # each retry took its stalled pushes back: the insertion never ran away
+    assert max(m[1].guidewire_insertion_mm for m in robot.moves) < 16.0 + 15.0
+
+
+def test_logging_work_runs_after_each_move_is_sent_never_before_it():
+    """idle (the recording and rerun work) must not delay a command: it runs right after each
+    move is sent and once at the end."""
+    clock, robot = Clock(), FakeRobot()
+    calls = []
+    loop = L.NavigationLoop(robot, TipFollowsInsertion(robot, clock), straight_plan(), project,
+                            MM_PER_PX, at_goal=lambda m, p: False, clock=clock,
+                            idle=lambda: calls.append(len(robot.moves)))
+    out = loop.run()
+    assert out.commands == len(robot.moves) > 0
+    assert calls == list(range(1, len(robot.moves) + 1)) + [len(robot.moves)]

@@ -80,3 +80,23 @@ def test_three_dimensional_tracker_in_millimetres():
     np.testing.assert_allclose(s.velocity, [10, 2, 5], atol=2.0)
     pred, cov = tr.predict(t[-1] + 0.5)
     assert np.linalg.norm(pred - (truth[-1] + 0.5 * np.array([10, 2, 5]))) < 2.0 and cov.shape == (3, 3)
+
+
+def test_a_jump_across_a_commanded_motion_is_accepted_after_a_maneuver():
+    """A tip at rest jumps 30 px while the robot moves: gated as an outlier unless the
+    tracker is told a motion ended (maneuver), then accepted with zero velocity."""
+    def run(maneuver):
+        tr = TipTracker(dim=2, meas_std=1.5, accel_std=400.0)
+        for i in range(10):
+            tr.update(i / 15, np.array([100.0, 100.0]))
+        if maneuver:
+            tr.maneuver(40.0)
+        return tr, tr.update(10 / 15, np.array([130.0, 100.0]))
+
+    _tr, plain = run(False)
+    assert not plain.accepted
+    tr, moved = run(True)
+    assert moved.accepted and np.linalg.norm(moved.position - [130.0, 100.0]) < 2.0
+    assert np.linalg.norm(moved.velocity) < 200.0  # not extrapolated as a 450 px/s motion
+    nxt = tr.update(11 / 15, np.array([130.5, 100.0]))
+    assert nxt.accepted and np.linalg.norm(nxt.position - [130.3, 100.0]) < 1.5
