@@ -5,6 +5,7 @@ call): anatomy -> C-arm -> plan -> robot + frame source (or the digital twin) ->
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -18,7 +19,7 @@ from navigator.loop import LoopLimits, NavigationLoop, Outcome, node_points
 from navigator.twin.rig import TwinSettings, truth_json
 
 OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm=math.inf,
-                       tip_lost_s=math.inf, no_frame_s=math.inf)
+                       tip_lost_s=math.inf, no_frame_s=math.inf, max_blind_steps=10**9)
 
 
 @dataclass(frozen=True)
@@ -165,6 +166,14 @@ def goal_checker(anatomy, target: str, registration, carm, margin_mm: float = GO
     return at_goal
 
 
+def route_in_view(carm, registration, points, margin_px: float = 10.0) -> bool:
+    """Every route point (N,3) mm projects inside the detector, `margin_px` from its edge."""
+    px = registration.project(carm, np.asarray(points, float).reshape(-1, 3))
+    w, h = carm.detector_px
+    return bool(np.all((px[:, 0] >= margin_px) & (px[:, 0] < w - margin_px)
+                       & (px[:, 1] >= margin_px) & (px[:, 1] < h - margin_px)))
+
+
 def observability(carm, min_exposed_mm: float = 8.0, margin_px: float = 10.0):
     """observable(expected_px, axes): the node projects into the detector and the wire
     sticks out of the catheter by at least `min_exposed_mm` (else it cannot be segmented)."""
@@ -252,7 +261,7 @@ def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndar
 MAX_EXCURSION_MM = 1.0
 PLAN_ATTEMPTS = 4
 REPLAN_ATTEMPTS = 2
-REPLAN_BUDGET_S = 0.035  # the planner's share of the 50 ms replanning budget
+REPLAN_BUDGET_S = 0.030  # the planner's share of the 50 ms replanning budget
 PLAN_CHUNK = 1000        # iterations grown between two looks at the deadline
 
 
@@ -276,13 +285,14 @@ def plan_by(deadline: float | None, anatomy, target: str, start_point, start_dir
 
 def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
               max_iterations: int = 60_000, attempts: int = PLAN_ATTEMPTS,
-              budget_s: float | None = None):
+              budget_s: float | None = None, accept=None):
     """The shortest of the planner's plans for seeds seed + 7919 i (i < attempts) whose
     segments stay inside the lumen (within MAX_EXCURSION_MM): RRT paths wander, and a rod
     pushed from the groin follows the shortest route far better than a detour over the
     arch's walls. If none passes, the least bad one with `success` False. Every tried seed
     (excursion, length) is in `plan.stats["feasibility"]`. budget_s: stop trying (and
-    growing) once this much wall time has passed (replanning)."""
+    growing) once this much wall time has passed (replanning). accept(plan) -> bool: a
+    further test a plan must pass (replanning: its route stays in the C-arm's view)."""
     from navigator.planning.planner import PlannerParams
 
     deadline = None if budget_s is None else time.perf_counter() + budget_s
@@ -300,8 +310,11 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
         ex = path_excursion_mm(anatomy, [n.point for n in p.nodes])
         worst = float(ex.max()) if len(ex) else 0.0
         length = float(p.path_length_mm)
+        ok = accept is None or bool(accept(p))
         tried.append({"seed": s, "excursion_mm": round(worst, 3), "length_mm": round(length, 1),
-                      "segment": int(ex.argmax()) if len(ex) else -1})
+                      "segment": int(ex.argmax()) if len(ex) else -1, "accepted": ok})
+        if not ok:
+            continue
         if worst <= MAX_EXCURSION_MM:
             if best is None or length < best[0]:
                 best = (length, p)
@@ -312,6 +325,8 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
     elif worst_ok is not None:
         p = replace(worst_ok[1], success=False, reason=f"every plan tried leaves the lumen "
                     f"by more than {MAX_EXCURSION_MM} mm: {tried}")
+    elif p is not None and p.success:  # every feasible plan was refused by `accept`
+        p = replace(p, success=False, reason=f"no plan tried passed the acceptance test: {tried}")
     return replace(p, stats={**(p.stats or {}), "feasibility": tried})
 
 
@@ -482,21 +497,56 @@ class _Sinks:
                 self.logger.log_true_wire(t, truth["guidewire"], truth["catheter"], frame=n)
 
 
-def warm_up_perception(carm) -> None:
-    """Segment two synthetic frames of the detector's size (no wire; a catheter with a wire
-    beyond it) so compiled kernels load before the first real frame is timed."""
+class IdleGC:
+    """Garbage collection off the frame-to-command path: during the loop automatic collection
+    is off (a full pass stalls a frame by up to 50 ms) and `step` collects while the robot
+    moves, the youngest generation every call and everything every `full_every` calls.
+    Objects made before the loop are frozen out of the scans."""
+
+    def __init__(self, full_every: int = 50):
+        self.full_every, self.n, self.was_enabled = full_every, 0, True
+
+    def __enter__(self) -> "IdleGC":
+        gc.collect()
+        gc.freeze()
+        self.was_enabled = gc.isenabled()
+        gc.disable()
+        return self
+
+    def step(self) -> None:
+        self.n += 1
+        gc.collect(2 if self.n % self.full_every == 0 else 0)
+
+    def __exit__(self, *exc) -> None:
+        gc.unfreeze()
+        if self.was_enabled:
+            gc.enable()
+
+
+def warm_up_perception(carm, samples=()) -> None:
+    """Segment synthetic frames of the detector's size (8- and 16-bit: empty, a catheter with
+    a wire beyond it, the wire's tip at the border, the tool crossing itself) and `samples`
+    (real frames, e.g. the twin's first) so compiled kernels load before the first real frame
+    is timed (a kernel's first call costs 10-70 ms)."""
     import cv2
 
     from navigator.imaging.segment import segment_wire
 
     w, h = carm.detector_px
     mmpp = float(carm.mm_per_px_at_isocentre)
-    img = np.full((h, w), 40000, np.uint16)
-    segment_wire(img, mmpp)
     r = lambda mm: max(1, int(round(mm / mmpp / 2)))  # noqa: E731 (px radius of a tool)
-    cv2.line(img, (w // 2, h - 1), (w // 2, h // 2), 12000, 2 * r(2.0))
-    cv2.line(img, (w // 2, h // 2), (w // 2 + w // 10, h // 3), 20000, 2 * r(0.9))
-    segment_wire(img, mmpp)
+    base = np.full((h, w), 0.8, np.float32)
+    frames = [base]
+    for tip in ((w // 2 + w // 10, h // 3), (w // 2 + w // 10, 2), (w // 3, h // 2 + h // 10)):
+        f = base.copy()
+        cv2.line(f, (w // 2, h - 1), (w // 2, h // 2), 0.3, 2 * r(2.0))
+        cv2.line(f, (w // 2, h // 2), tip, 0.45, 2 * r(0.9))
+        frames.append(f)
+    for f in frames:
+        for top, dtype in ((255, np.uint8), (65535, np.uint16)):
+            segment_wire((f * top).astype(dtype), mmpp)
+    for img in samples:
+        segment_wire(img, mmpp)
 
 
 def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
@@ -578,14 +628,17 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         sinks = _Sinks(writer, logger, carm, registration, loop_ref, clock)
         perception = Perception(source, carm, registration, anatomy, on_frame=sinks.frame,
                                 clock=clock)
-        warm_up_perception(carm)
+        warm_up_perception(carm, [twin.render_sample()] if twin is not None else [])
+
+        def in_view(p) -> bool:  # the loop must see the tip along the whole new route
+            return route_in_view(carm, registration, [n.point for n in p.nodes])
 
         def replan(start_mm, direction):
             try:
                 # two seeds at most, within REPLAN_BUDGET_S: the replan budget is 50 ms
                 p = make_plan(anatomy, cfg.target, cfg.seed + 1, inside_point(anatomy, start_mm),
                               direction, cfg.replan_iterations, attempts=REPLAN_ATTEMPTS,
-                              budget_s=REPLAN_BUDGET_S)
+                              budget_s=REPLAN_BUDGET_S, accept=in_view)
             except InputError:
                 return None
             if not p.success:
@@ -602,6 +655,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
             return new
 
         limits = cfg.limits if cfg.closed_loop else OPEN_LOOP
+        collector = IdleGC()
         loop = NavigationLoop(robot, perception, exec_plan,
                               project=lambda P: registration.project(carm, P),
                               mm_per_px=float(carm.mm_per_px_at_isocentre),
@@ -609,11 +663,12 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               replan=replan if cfg.closed_loop else None, limits=limits,
                               sink=sinks.event, observable=observability(carm),
                               node_radius=lambda pts: node_radii(anatomy, pts), clock=clock,
-                              idle=sinks.drain)
+                              idle=lambda: (sinks.drain(), collector.step()))
         loop_ref.append(loop)
         say(f"executing {len(exec_plan['steps'])} steps "
             f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")
-        outcome = loop.run()
+        with collector:
+            outcome = loop.run()
         result = RunResult(outcome, exec_plan, config, registration=registration.to_dict(),
                            frames=sinks.frames,
                            stage_ms={k: float(np.median(v)) for k, v in sinks.stage_ms.items()},

@@ -63,6 +63,7 @@ class LoopLimits:
     move_timeout_s: float = 30.0
     max_replans: int = 5
     max_retries: int = 11          # retract-and-rotate attempts at one trouble spot
+    max_blind_steps: int = 4       # steps in a row run open loop (tip not observable): hold
     max_looks: int = 2             # turns of the wire to show a tip hidden along the beam
     look_roll_deg: float = 90.0
     retract_mm: float = 8.0        # how far behind the last good node a retry pulls back
@@ -138,6 +139,7 @@ class LoopState:
     feed_mm: float = 0.0           # guidewire insertion sent since the stall window opened
     window_arc_mm: float = float("nan")  # the tip's place along the route then (nan: closed)
     looks: int = 0                 # wire turns since the tip was last seen
+    blind_steps: int = 0           # steps in a row where the tip could not be observed
     commands: int = 0
     last_seen: float = 0.0         # monotonic time the tip was last found
     last_frame: float = 0.0        # monotonic time of the last frame
@@ -372,6 +374,17 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                     dev, short)
 
 
+def decide_blind(k: int, blind_steps: int, limits: LoopLimits) -> Decision:
+    """The decision after a step whose tip cannot be observed (its node outside the view or
+    the wire inside the catheter): open loop, for at most max_blind_steps steps in a row."""
+    if blind_steps > limits.max_blind_steps:
+        return Decision("hold", k, f"tip not observable for {blind_steps} steps in a row "
+                        f"(outside the view or inside the catheter; limit "
+                        f"{limits.max_blind_steps})", stop=TIP_LOST)
+    return Decision("continue", k, "tip not observable here (outside the view or inside the "
+                    "catheter): open loop")
+
+
 def target_axes(step: dict, state: LoopState) -> dict:
     """Absolute axis targets (mm, deg) of a plan step, shifted by the plan base and the
     accumulated insertion correction."""
@@ -439,6 +452,7 @@ class NavigationLoop:
         self.decisions: list[dict] = []
         self.latencies_ms: list[float] = []
         self.replan_ms: list[float] = []
+        self.fresh_arrival: float | None = None
         self._set_plan(plan)
 
     def _set_plan(self, plan) -> None:
@@ -457,6 +471,7 @@ class NavigationLoop:
         st = self.state
         return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections,
                 "step_corrections": st.step_corrections, "looks": st.looks,
+                "blind_steps": st.blind_steps,
                 "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm}
 
     def _emit(self, kind: str, **data) -> None:
@@ -544,14 +559,15 @@ class NavigationLoop:
             if obs.found:
                 st.looks = 0
             if not expect and not obs.found and obs.event == "":
-                dec = Decision("continue", k, "tip not observable here (outside the view or "
-                               "inside the catheter): open loop")
+                st.blind_steps += 1
+                dec = decide_blind(k, st.blind_steps, lim)
                 self.decisions.append(dec.to_dict())
                 self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                            tip_px=None, tip_mm=None,
                            expected_px=list(map(float, self.points_px[k])),
                            state=self._counters(), observable=False)
                 return obs, dec
+            st.blind_steps = 0
             at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
                          self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
@@ -604,6 +620,8 @@ class NavigationLoop:
             elif dec.kind == "replan":
                 if not self._replan(obs, axes):
                     return PLAN_FAILED, "replanning from the observed tip found no path"
+                if self.fresh_arrival is not None:
+                    arrival, self.fresh_arrival = self.fresh_arrival, None
             self._stall_window(obs, dec, k)
 
     def _stall_window(self, obs: Observation, dec: Decision, k: int) -> None:
@@ -735,6 +753,7 @@ class NavigationLoop:
         self._command(back, f"plan{st.replans}-replan-back-c{st.commands}", None)
         back = self._retract_into_route(back)
         again = self.observer.observe(after=self.clock())
+        self.fresh_arrival = again.arrival or None  # the next command is decided on this frame
         return bool(again.found) and self._replan_from(again, back, st.good_step + 1)
 
     def _replan_from(self, obs: Observation, axes: dict, k: int) -> bool:

@@ -25,7 +25,8 @@ class PerceptionSettings:
     lost_after_s: float = 1.0
     read_timeout_s: float = 1.0
     max_stale_frames: int = 30
-    motion_std_px: float = 40.0   # tip jump expected across one commanded motion (~8 mm)
+    motion_std_px: float = 60.0   # tip jump expected across one commanded motion (~12 mm;
+                                  # the gate then passes jumps up to ~45 mm, a whole move)
 
 
 class Perception:

@@ -13,6 +13,7 @@ from navigator.loop import (
     LoopLimits,
     LoopState,
     decide,
+    decide_blind,
     node_centres,
     node_radii_of,
 )
@@ -99,16 +100,16 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
             exp_px = np.asarray(ev.get("expected_px") or registration.project(carm, pts[k][None])[0])
             goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px))
             if ev.get("observable") is False:
-                agree += want["kind"] == "continue"
-                continue
-            now = obs.timestamp
-            clk = ev.get("clock")
-            if clk:  # the loop's own clock readings: the lost-tip / no-frame timers replay exactly
-                now, state.last_seen, state.last_frame = (clk["now"], clk["last_seen"],
-                                                          clk["last_frame"])
-            got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
-                         goal, k == len(pts) - 1, registration.project(carm, pts),
-                         float(ev.get("radius_mm", 0.0)) if radii is None else radii)
+                got = decide_blind(k, state.blind_steps, limits)
+            else:
+                now = obs.timestamp
+                clk = ev.get("clock")
+                if clk:  # the loop's own clock readings: the timers replay exactly
+                    now, state.last_seen, state.last_frame = (clk["now"], clk["last_seen"],
+                                                              clk["last_frame"])
+                got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
+                             goal, k == len(pts) - 1, registration.project(carm, pts),
+                             float(ev.get("radius_mm", 0.0)) if radii is None else radii)
             if got.kind == want["kind"]:
                 agree += 1
             else:

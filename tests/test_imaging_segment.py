@@ -139,3 +139,92 @@ def test_hooked_tip_beyond_the_catheter_bending_partly_along_the_beam_is_found(c
     det = segment_wire(img, carm.mm_per_px_at_isocentre)
     assert det.found, det.reason
     assert _err_mm(det, truth, carm) < 0.5
+
+
+def _at_px(carm, px):
+    """World point (mm) on the isocentre plane that projects to pixel px (col, row)."""
+    o, d = carm.pixel_ray(np.asarray(px, dtype=np.float64))
+    e_d = carm.basis[2]
+    return o + ((np.asarray(carm.isocentre_mm) - o) @ e_d) / (d @ e_d) * d
+
+
+def _vertical_tool(carm, tip_row, cath_row=600.0, col=500.0):
+    wire = scenes.resample(np.array([_at_px(carm, (col, 1100.0)), _at_px(carm, (col, tip_row))]), 0.5)
+    cath = scenes.resample(np.array([_at_px(carm, (col, 1100.0)), _at_px(carm, (col, cath_row))]), 0.5)
+    return wire, cath
+
+
+@pytest.mark.parametrize("tip_row", [12.0, 16.0])
+def test_tip_a_few_pixels_inside_the_image_border_is_found_when_the_wire_visibly_ends(tip_row):
+    carm = load_carm()
+    rend = FluoroRenderer(None, carm)
+    wire, cath = _vertical_tool(carm, tip_row)
+    img, truth = rend.render(wire, cath, WIRE_035, CATH_6F, noise="low", seed=4)
+    assert truth.tip_visible and truth.tip_px[1] < 18.0
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert det.found, det.reason
+    assert _err_mm(det, truth, carm) < 0.5
+
+
+def test_wire_running_out_of_the_image_gives_no_tip_at_the_border():
+    carm = load_carm()
+    rend = FluoroRenderer(None, carm)
+    wire, cath = _vertical_tool(carm, -60.0)
+    img, truth = rend.render(wire, cath, WIRE_035, CATH_6F, noise="low", seed=4)
+    assert not truth.tip_visible
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert not det.found and "border" in det.reason
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_faint_wire_shaft_between_the_catheter_and_the_opaque_tip_is_bridged(classic, seed):
+    # 0.014" wire, high noise over the contrast roadmap: the non-opaque shaft beyond the
+    # catheter tip fades into the noise; the opaque distal part must still be joined to the tool
+    _, carm, rend = classic
+    pose = scenes.tool_pose(scenes.phantom_wire_path("classic", "LCCA"), 259.5, gap_mm=23.4, roll_deg=123.0)
+    img, truth = rend.render(pose.guidewire, pose.catheter, WIRE_014, CATH_5F, roadmap=True, noise="high", seed=seed)
+    assert truth.tip_visible
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert det.found, det.reason
+    assert _err_mm(det, truth, carm) < 0.5
+
+
+@pytest.fixture(scope="module")
+def vertebral():
+    from navigator.anatomy.phantoms import build_phantom
+
+    an = build_phantom("vertebral", 2000)
+    carm = load_carm().centred_on(scenes.view_points(an))
+    return an, carm, FluoroRenderer(an, carm)
+
+
+@pytest.mark.parametrize("insertion,gap", [(298.0, 20.1), (305.0, 20.6)])
+def test_wire_beside_its_own_catheter_loop_is_found_on_the_skeleton_branch(vertebral, insertion, gap):
+    # vertebral arch -> RCCA: the catheter loops back on itself and the wire runs up beside
+    # it, so the longest skeleton path follows the catheter loop and misses the wire
+    _, carm, rend = vertebral
+    pose = scenes.tool_pose(scenes.phantom_wire_path("vertebral", "RCCA"), insertion, gap_mm=gap, roll_deg=155.0)
+    img, truth = rend.render(pose.guidewire, pose.catheter, WIRE_035, CATH_6F, noise="low", seed=0)
+    assert truth.tip_visible
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert det.found, det.reason
+    assert _err_mm(det, truth, carm) < 0.5
+
+
+def test_fused_kernels_match_the_reference_filters():
+    import cv2
+
+    from navigator.imaging.segment import _bin2_sqrt, ridge_response
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (64, 80)).astype(np.uint8)
+    ref = cv2.sqrt(cv2.resize(img.astype(np.float32), (40, 32), interpolation=cv2.INTER_AREA))
+    assert np.allclose(_bin2_sqrt(img), ref, atol=1e-5)
+    g = cv2.GaussianBlur(ref, (0, 0), 1.0)
+    h, w = g.shape
+    best = np.full((h - 4, w - 4), -np.inf, np.float32)
+    for dx, dy in ((2, 0), (2, 1), (2, 2), (1, 2), (0, 2), (-1, 2), (-2, 2), (-2, 1)):
+        best = np.maximum(best, np.minimum(g[2 + dy:h - 2 + dy, 2 + dx:w - 2 + dx], g[2 - dy:h - 2 - dy, 2 - dx:w - 2 - dx]))
+    want = np.zeros_like(g)
+    want[2:-2, 2:-2] = np.maximum(best - g[2:-2, 2:-2], 0)
+    assert np.allclose(ridge_response(g), want, atol=1e-6)

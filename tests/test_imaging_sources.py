@@ -143,6 +143,24 @@ def test_rle_compressed_dicom_decodes_and_missing_geometry_is_reported_not_fatal
     np.testing.assert_array_equal(got[1].image, frames[1])
 
 
+def test_jpeg_lossless_dicom_as_real_systems_write_it_decodes_exactly():
+    """A vendored JPEG Lossless (process 14) file (tests/data/README.md): decoded by
+    pylibjpeg, pixel for pixel what the codec gives, missing geometry reported."""
+    import pydicom
+    from pathlib import Path
+
+    path = Path(__file__).parent / "data" / "jpeg_lossless_p14.dcm"
+    ref = pydicom.dcmread(path)
+    assert ref.file_meta.TransferSyntaxUID == "1.2.840.10008.1.2.4.70"
+    with open_source(f"dicom:{path}") as src:
+        assert src.meta["transfer_syntax"] == "1.2.840.10008.1.2.4.70"
+        assert "DistanceSourceToDetector" in src.meta["missing"]
+        got = list(src.frames())
+    assert len(got) == 1 and got[0].image.shape == (1024, 256)
+    np.testing.assert_array_equal(got[0].image, ref.pixel_array)
+    assert got[0].image.max() > 0
+
+
 def test_dicom_with_a_damaged_pixel_stream_reports_corrupt_frames(tmp_path):
     frames = _frames(3, dtype=np.uint8)
     ds = _xa_dataset(frames)

@@ -122,3 +122,29 @@ def test_perception_marks_the_first_frame_after_each_motion_and_replay_reads_the
     assert seen[-3:] == [False, True, False]
     assert recorded_motion(Frame(0.0, None, {"event": {"after_motion": True}}))
     assert not recorded_motion(Frame(0.0, None, {"event": None}))
+
+
+def test_a_replan_must_keep_its_route_in_the_view(classic):
+    carm = load_carm().centred_on(classic.vertices)
+    reg = Registration(np.eye(3), np.zeros(3))
+    centre = classic.vertices.mean(axis=0)
+    assert A.route_in_view(carm, reg, [centre, centre + [0, 0, 10.0]])
+    assert not A.route_in_view(carm, reg, [centre, centre + [0, 0, 1000.0]])
+    refused = A.make_plan(classic, "LCCA", 0, attempts=2, accept=lambda p: False)
+    assert not refused.success and "acceptance" in refused.reason
+    assert all(t.get("accepted") is False for t in refused.stats["feasibility"] if "accepted" in t)
+
+
+def test_idle_gc_turns_automatic_collection_off_during_the_loop_and_restores_it():
+    import gc
+
+    assert gc.isenabled()
+    with A.IdleGC(full_every=2) as c:
+        assert not gc.isenabled()
+        before = gc.get_count()[0]
+        junk = [[i] for i in range(1000)]
+        assert gc.get_count()[0] > before
+        c.step()
+        assert gc.get_count()[0] < 50
+        del junk
+    assert gc.isenabled()

@@ -462,3 +462,16 @@ def test_logging_work_runs_after_each_move_is_sent_never_before_it():
     out = loop.run()
     assert out.commands == len(robot.moves) > 0
     assert calls == list(range(1, len(robot.moves) + 1)) + [len(robot.moves)]
+
+
+def test_steps_the_tip_cannot_be_observed_run_open_loop_only_a_few_in_a_row():
+    """A route that leaves the view: up to max_blind_steps steps run open loop, then hold."""
+    clock, robot = Clock(), FakeRobot()
+    loop = L.NavigationLoop(robot, TipFollowsInsertion(robot, clock, visible=lambda i: False),
+                            straight_plan(n=9), project, MM_PER_PX, at_goal=lambda m, p: False,
+                            limits=L.LoopLimits(max_blind_steps=3), clock=clock,
+                            observable=lambda px, axes: False)
+    out = loop.run()
+    assert out.stop == L.TIP_LOST and "not observable for 4 steps" in out.reason
+    assert len(robot.moves) == 4 and robot.held
+    assert L.decide_blind(1, 3, L.LoopLimits(max_blind_steps=3)).kind == "continue"

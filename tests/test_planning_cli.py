@@ -87,3 +87,8 @@ def test_wilson_interval_brackets_the_rate():
     assert lo[0] == 0 and hi[0] == pytest.approx(0.037, abs=0.001)
     assert lo[1] < 0.5 < hi[1] and hi[2] == 1 and lo[2] == pytest.approx(0.963, abs=0.001)
     assert list(success_curve([5, 10, 99], [1, 1, 0], np.array([0, 5, 9, 10, 100]))) == [0, 1, 1, 2, 2]
+
+
+def test_a_usage_error_prints_clicks_message_and_exits_2(capsys):
+    code, _out, err = run(capsys, "plan", "bovine", "--no-such-option")
+    assert code == 2 and "No such option" in err

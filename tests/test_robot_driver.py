@@ -8,6 +8,7 @@ error says what happened. Time runs 50x faster in the simulator; waits are event
 import _thread
 import re
 import threading
+import time
 from collections import Counter
 
 import pytest
@@ -185,8 +186,12 @@ def test_jog_cancel_that_leaves_the_controller_in_jog_falls_back_to_reset_and_un
     robot.jog_cancel()
     assert any("still in Jog" in w for w in robot.warnings)
     assert sim.received_realtime().count(b"\x18") == 2  # connect + fallback
-    assert "$X" in sim.received_lines()
     assert robot.status().state == "Idle" and not robot.held
+    # the simulator's thread may log the unlock line a moment after the driver saw it work
+    deadline = time.monotonic() + 5.0
+    while "$X" not in sim.received_lines() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert "$X" in sim.received_lines()
 
 
 def test_sticky_error_is_cleared_so_the_next_line_runs(rig):

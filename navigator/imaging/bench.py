@@ -74,8 +74,9 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
     base = load_carm()
     groups: dict[str, _Acc] = {}
     failures: list[dict] = []
-    times = {"render": [], "segment": [], "track": [], "perception_cpu": [], "ridge": [], "label": [], "path": [],
-             "refine": []}
+    times = {"render": [], "segment": [], "track": [], "perception": [], "perception_cpu": [], "ridge": [],
+             "label": [], "path": [], "refine": []}
+    slow: list[tuple] = []      # (segment + track ms, frame, stage timings): where the p95 goes
     t_start = time.perf_counter()
     seq_i = 0
     mmpp = None
@@ -128,6 +129,11 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
                         times["render"].append((t1 - t0) * 1e3)
                         times["segment"].append((t2 - t1) * 1e3)
                         times["track"].append((t3 - t2) * 1e3)
+                        times["perception"].append((t3 - t1) * 1e3)
+                        slow.append(((t3 - t1) * 1e3, f"{kind} {target} {noise}{'+roadmap' if roadmap else ''} #{k}",
+                                     {st: round(float(v), 2) for st, v in det.timings_ms.items()}))
+                        if len(slow) > 64:
+                            slow = sorted(slow, key=lambda r: -r[0])[:8]
                         for stage in ("ridge", "label", "path", "refine"):
                             if stage in det.timings_ms:
                                 times[stage].append(det.timings_ms[stage])
@@ -173,6 +179,8 @@ def run_perception_bench(frames: int = 24, size: int = 1024, phantoms=("classic"
                         progress(f"{kind} {target} {key} {tool_label}: {acc.found}/{acc.visible} found")
     res = _summarise(groups, times, mmpp, size, frames, time.perf_counter() - t_start)
     res["failures"] = failures
+    res["slowest_frames"] = [{"ms": round(ms, 2), "frame": where, "stages_ms": st}
+                             for ms, where, st in sorted(slow, key=lambda r: -r[0])[:5]]
     return res
 
 
@@ -237,10 +245,15 @@ def format_table(res: dict) -> str:
     tm = res["timing_ms"]
     lines.append("time per frame (ms, median / p95 / max): " + ", ".join(
         f"{k} {v['median']:.2f}/{v['p95']:.2f}/{v['max']:.2f}" for k, v in tm.items() if k != "precompute_s"))
-    seg_track = tm["segment"]["median"] + tm["track"]["median"]
-    lines.append(f"perception (segment + track) median {seg_track:.2f} ms wall, "
+    seg_track = tm["perception"]["median"] if "perception" in tm else tm["segment"]["median"] + tm["track"]["median"]
+    p95 = f" (p95 {tm['perception']['p95']:.2f})" if "perception" in tm else ""
+    lines.append(f"perception (segment + track) median {seg_track:.2f} ms wall{p95}, "
                  f"{tm['perception_cpu']['median']:.2f} ms CPU (p95 {tm['perception_cpu']['p95']:.2f}) "
                  f"vs aim < {a['per_frame_ms']:.0f} ms; "
                  f"static precompute per phantom {np.mean([0] + [tm['precompute_s']['median']]):.2f} s "
                  f"(once per anatomy and rig); wall {res['wall_s']:.1f} s")
+    if res.get("slowest_frames"):
+        lines.append("slowest frames (segment + track ms: stages): " + "; ".join(
+            f"{r['frame']} {r['ms']:.1f}: " + " ".join(f"{k} {v:.1f}" for k, v in r["stages_ms"].items() if k != "total")
+            for r in res["slowest_frames"][:3]))
     return "\n".join(lines)

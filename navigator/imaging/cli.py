@@ -240,6 +240,7 @@ def bench_perception_cmd(
     noises: str = typer.Option("low,medium,high", "--noise", help="Comma-separated noise levels."),
     roadmap: str = typer.Option("both", "--roadmap", help="off, on or both."),
     faces: int = typer.Option(4000, "--faces", min=200, help="Phantom mesh resolution."),
+    seed: int = typer.Option(0, "--seed", help="Noise seed of the rendered frames."),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """Tip detection rate, tip and centerline errors, false detections and time per stage."""
@@ -250,7 +251,7 @@ def bench_perception_cmd(
         raise InputError(f"--roadmap {roadmap!r}: use off, on or both")
     res = run_perception_bench(frames=frames, size=size, phantoms=tuple(p for p in phantoms.split(",") if p),
                                noises=tuple(n for n in noises.split(",") if n), roadmaps=modes[roadmap],
-                               faces=faces)
+                               faces=faces, seed=seed)
     if as_json:
         typer.echo(json.dumps(res, indent=2, default=float))
         return

@@ -36,7 +36,7 @@ class RenderTruth:
     catheter_px: np.ndarray       # (M, 2) projected catheter, base to tip
     catheter_tip_px: np.ndarray   # (2,) (nan when there is no catheter)
     catheter_mask: np.ndarray     # (H, W) bool
-    tip_visible: bool             # tip inside the image and beyond the catheter tip
+    tip_visible: bool             # tip (its end cap) inside the image, beyond the catheter tip
     exposed_px: np.ndarray        # (K, 2) the part of the wire outside the catheter, base to tip
     mm_per_px: float              # at the isocentre
 
@@ -317,9 +317,12 @@ class FluoroRenderer:
         top = 255.0 if bits == 8 else 65535.0
         img = np.clip(signal * np.float32(sc.gain * top), 0, top)
         img = img.astype(np.uint8) if bits == 8 else img.astype(np.uint16)
-        return img, self._truth(gw, ct, wire_mask, cath_mask)
+        # the tip counts as visible only with its end cap inside the image: a wire cut off by
+        # the border cannot be told from one running out of the image
+        margin = wire_radius_mm / carm.mm_per_px_at_isocentre + 1.0
+        return img, self._truth(gw, ct, wire_mask, cath_mask, margin)
 
-    def _truth(self, gw, ct, wire_mask, cath_mask) -> RenderTruth:
+    def _truth(self, gw, ct, wire_mask, cath_mask, margin_px: float = 0.0) -> RenderTruth:
         carm = self.carm
         w, h = carm.detector_px
         gpx = carm.project(gw) if len(gw) else np.zeros((0, 2))
@@ -328,7 +331,8 @@ class FluoroRenderer:
         ctip = cpx[-1] if len(cpx) else np.full(2, np.nan)
         exposed = exposed_wire(gw, ct) if len(gw) else np.zeros((0, 3))
         epx = carm.project(exposed) if len(exposed) else np.zeros((0, 2))
-        inside = bool(len(gpx)) and 0 <= tip[0] <= w - 1 and 0 <= tip[1] <= h - 1
+        m = margin_px
+        inside = bool(len(gpx)) and m <= tip[0] <= w - 1 - m and m <= tip[1] <= h - 1 - m
         visible = inside and len(exposed) >= 2 and _arc_px(epx) > 3.0
         return RenderTruth(tip_px=tip, centerline_px=gpx, mask=wire_mask, catheter_px=cpx, catheter_tip_px=ctip,
                            catheter_mask=cath_mask, tip_visible=bool(visible), exposed_px=epx,

@@ -1,17 +1,23 @@
 """Guidewire segmentation: frame -> ordered wire centerline (base to tip) and tip pixel.
 
 Classical pipeline (budget: a few ms per 1024 x 1024 frame, one core):
-1. grey float, downscale to a working size (~512 px), sqrt (variance-stabilises quantum
-   noise), Gaussian smoothing;
-2. a two-sided ridge filter (8 directions o, |o| ~ 2 px, cv2 min/max):
+1. downscale to a working size (~512 px; an 8-bit frame of twice that size: a fused numba
+   2 x 2 mean), sqrt (variance-stabilises quantum noise), Gaussian smoothing;
+2. a two-sided ridge filter (8 directions o, |o| ~ 2 px, one fused numba pass):
    max_o min(G(p + o), G(p - o)) - G(p): a dark line must be darker than BOTH sides, which
    rejects the edges of bones and of contrast-filled vessels; normalised by a robust noise
    estimate;
 3. hysteresis threshold, connected components, the strongest long component is the tool
    (wire, possibly inside a catheter);
-4. skeleton + longest geodesic path (numba BFS) -> ordered pixels;
+4. skeleton + longest geodesic path (numba BFS) -> ordered pixels; components near a path end
+   are joined (within 20 px: any strong or >= 2 mm long one; up to 20 mm ahead, in a cone
+   around the end's direction: a strong elongated one, the opaque wire tip beyond a faint
+   shaft); when the longest path reads as catheter only, the paths to the skeleton's other
+   branches are tried (a tool lying over itself), accepting a wire that ends at the branch
+   end and lies clear of the longest path;
 5. on the full-resolution image: lateral profiles along the path (background: a quadratic
-   fitted to their outer parts, so a contrast-filled vessel's own profile cancels) give a
+   fitted to their outer parts, refitted once without much darker samples such as another
+   strand of the tool, so a contrast-filled vessel's own profile cancels) give a
    sub-pixel centreline, the FWHM, and the relative darkness at 0.58 mm beside the path
    (inside any catheter >= 4 F, beyond a thin wire): a path end still dark there (t-test
    against the profile noise, and >= 18 % of the centre darkness, and not thinner than the
@@ -20,6 +26,9 @@ Classical pipeline (budget: a few ms per 1024 x 1024 frame, one core):
    stretch: the radio-opaque wire segment inside the catheter) to the other end, whose tip is refined
    to sub-pixel by the half-contrast crossing along the wire axis. Without a catheter the
    base is the end entering from the image border, else the end away from the prior tip.
+   A tip within a profile's reach of the border is kept only when the wire visibly ends:
+   the wire-to-background step along its axis, measured inside the image, is at least half
+   the wire's lateral depth.
 Pixels are (col, row) of the input image.
 """
 
@@ -53,6 +62,9 @@ class SegmentParams:
     wire_cath_fraction: float = 0.25  # the wire part may look catheter-like at most this often
     thin_end_ratio: float = 0.85    # an end this much thinner (FWHM) than the other is wire
     catheter_step_t: float = 6.0    # t statistic of the catheter's darkness beside the path
+    link_weak_mm: float = 2.0       # a component this long joins a path end without a z_high seed
+    link_far_mm: float = 20.0       # farthest gap bridged to a strong component ahead of a path end
+    link_far_cone_deg: float = 50.0 # ... within this angle of the end's direction
     trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
     catheter_max_mm: float = 2.4    # widest catheter expected (7 F): the background lies beyond
     profile_half_full: float = 14.0 # lateral profile half-length (full-res px)
@@ -130,22 +142,52 @@ def _bilinear(g, x, y):
             + (1 - fx) * fy * g[y0 + 1, x0] + fx * fy * g[y0 + 1, x0 + 1])
 
 
-# integer offsets of about 2 px in 8 directions (0 .. 157.5 deg)
-_OFFSETS = ((2, 0), (2, 1), (2, 2), (1, 2), (0, 2), (-1, 2), (-2, 2), (-2, 1))
+@njit(cache=True)
+def _ridge_kernel(g, scale):
+    """ridge_response(g) * scale, fused: the 8 directions o of about 2 px (0 .. 157.5 deg)
+    (2,0) (2,1) (2,2) (1,2) (0,2) (-1,2) (-2,2) (-2,1) as (dx, dy)."""
+    h, w = g.shape
+    out = np.zeros((h, w), np.float32)
+    for y in range(2, h - 2):
+        a2 = g[y - 2]
+        a1 = g[y - 1]
+        c0 = g[y]
+        b1 = g[y + 1]
+        b2 = g[y + 2]
+        o = out[y]
+        for x in range(2, w - 2):
+            m = min(c0[x + 2], c0[x - 2])
+            m = max(m, min(b1[x + 2], a1[x - 2]))
+            m = max(m, min(b2[x + 2], a2[x - 2]))
+            m = max(m, min(b2[x + 1], a2[x - 1]))
+            m = max(m, min(b2[x], a2[x]))
+            m = max(m, min(b2[x - 1], a2[x + 1]))
+            m = max(m, min(b2[x - 2], a2[x + 2]))
+            m = max(m, min(b1[x - 2], a1[x + 2]))
+            d = (m - c0[x]) * scale
+            o[x] = d if d > 0 else np.float32(0.0)
+    return out
 
 
 def ridge_response(g: np.ndarray) -> np.ndarray:
     """(H, W) float32 two-sided dark-line response of a smoothed image:
     max over 8 directions o of min(g(p + o), g(p - o)) - g(p), clamped at 0 (0 at the border)."""
-    h, w = g.shape
-    b = 2
-    c = g[b:h - b, b:w - b]
-    best = None
-    for dx, dy in _OFFSETS:
-        m = cv2.min(g[b + dy:h - b + dy, b + dx:w - b + dx], g[b - dy:h - b - dy, b - dx:w - b - dx])
-        best = m if best is None else cv2.max(best, m)
-    out = np.zeros_like(g)
-    out[b:h - b, b:w - b] = cv2.max(cv2.subtract(best, c), 0.0)
+    return _ridge_kernel(np.ascontiguousarray(g, dtype=np.float32), np.float32(1.0))
+
+
+@njit(cache=True)
+def _bin2_sqrt(img):
+    """(H // 2, W // 2) float32 sqrt of the 2 x 2 block means of an 8-bit image (= INTER_AREA
+    halving, then sqrt)."""
+    h, w = img.shape[0] // 2, img.shape[1] // 2
+    out = np.empty((h, w), np.float32)
+    for y in range(h):
+        r0 = img[2 * y]
+        r1 = img[2 * y + 1]
+        for x in range(w):
+            s = (np.float32(r0[2 * x]) + np.float32(r0[2 * x + 1]) + np.float32(r1[2 * x])
+                 + np.float32(r1[2 * x + 1]))
+            out[y, x] = np.sqrt(s * np.float32(0.25))
     return out
 
 
@@ -223,22 +265,95 @@ def _longest_path(mask):
 
 
 @njit(cache=True)
+def _bfs_prev(mask, sy, sx):
+    """BFS tree on an 8-connected skeleton mask from pixel (sy, sx): (H, W) int64 flat index
+    of each pixel's predecessor (-1 at the start, -2 where not reached)."""
+    h, w = mask.shape
+    prev = np.full((h, w), -2, np.int64)
+    queue = np.empty(h * w, np.int64)
+    prev[sy, sx] = -1
+    queue[0] = sy * w + sx
+    head, tail = 0, 1
+    while head < tail:
+        i = queue[head]
+        head += 1
+        y, x = i // w, i % w
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                yy, xx = y + dy, x + dx
+                if (dy == 0 and dx == 0) or yy < 0 or xx < 0 or yy >= h or xx >= w:
+                    continue
+                if mask[yy, xx] and prev[yy, xx] == -2:
+                    prev[yy, xx] = i
+                    queue[tail] = yy * w + xx
+                    tail += 1
+    return prev
+
+
+def _branch_paths(skel: np.ndarray, path_rc: np.ndarray, min_branch: float) -> list:
+    """Alternative tool paths on a skeleton whose longest path (path_rc, (K, 2) row, col) may
+    have missed the wire: from either end of path_rc to every skeleton end point whose branch
+    off path_rc is at least min_branch px long (a tool lying over itself). List of
+    ((M, 2) row, col path, branch length px)."""
+    sk = skel.astype(np.uint8)
+    nb = cv2.filter2D(sk, -1, np.ones((3, 3), np.float32), borderType=cv2.BORDER_CONSTANT)
+    ey, ex = np.nonzero((sk > 0) & (nb == 2))
+    on_path = np.zeros(skel.shape, bool)
+    on_path[path_rc[:, 0], path_rc[:, 1]] = True
+    ends = [(y, x) for y, x in zip(ey, ex) if not on_path[y, x]]
+    if not ends:
+        return []
+    w = skel.shape[1]
+    out = []
+    for sy, sx in (path_rc[0], path_rc[-1]):
+        prev = _bfs_prev(skel, int(sy), int(sx))
+        for y, x in ends:
+            if prev[y, x] == -2:
+                continue
+            pts, i = [], y * w + x
+            while i >= 0:
+                pts.append((i // w, i % w))
+                i = prev[i // w, i % w]
+            pts = np.array(pts[::-1], np.int64)
+            nb_len = int((~on_path[pts[:, 0], pts[:, 1]]).sum())
+            if nb_len >= min_branch:
+                out.append((pts, nb_len))
+    return out
+
+
+@njit(cache=True, fastmath=True)
 def _lateral_profiles(img, pts, nrm, half, step, along):
     """(K, S) samples of img across the path: pts (K,2) x,y, unit normals (K,2); each sample
-    averaged over +-along px along the tangent."""
+    the mean of 5 bilinear samples over +-along px along the tangent."""
     k = pts.shape[0]
     s = int(2 * half / step) + 1
+    h, w = img.shape
+    xmax = w - 1.001
+    ymax = h - 1.001
     out = np.empty((k, s), np.float64)
     for i in range(k):
-        tx, ty = -nrm[i, 1], nrm[i, 0]
+        nx, ny = nrm[i, 0], nrm[i, 1]
+        tx, ty = -ny, nx
         for j in range(s):
             o = -half + j * step
-            x = pts[i, 0] + o * nrm[i, 0]
-            y = pts[i, 1] + o * nrm[i, 1]
+            bx = pts[i, 0] + o * nx
+            by = pts[i, 1] + o * ny
             acc = 0.0
-            for a in (-along, -0.5 * along, 0.0, 0.5 * along, along):
-                acc += _bilinear(img, x + a * tx, y + a * ty)
-            out[i, j] = acc / 5.0
+            for q in range(5):
+                a = (q - 2) * 0.5 * along
+                x = min(max(bx + a * tx, 0.0), xmax)
+                y = min(max(by + a * ty, 0.0), ymax)
+                x0 = int(x)
+                y0 = int(y)
+                fx = x - x0
+                fy = y - y0
+                g00 = np.float64(img[y0, x0])
+                g01 = np.float64(img[y0, x0 + 1])
+                g10 = np.float64(img[y0 + 1, x0])
+                g11 = np.float64(img[y0 + 1, x0 + 1])
+                top = g00 + fx * (g01 - g00)
+                acc += top + fy * (g10 + fx * (g11 - g10) - top)
+            out[i, j] = acc * 0.2
     return out
 
 
@@ -263,9 +378,21 @@ def _axial_profile(img, p, t, n, s0, s1, step, lat):
 # ---------------------------------------------------------------------------------------
 def _noise_scale(g: np.ndarray) -> float:
     """Robust std of pixel noise of the smoothed working image (from 2nd differences)."""
+    return float(1.4826 * _abs_lap_median(np.ascontiguousarray(g, dtype=np.float32))) + 1e-6
+
+
+@njit(cache=True)
+def _abs_lap_median(g):
+    """Median |horizontal 2nd difference| on every 3rd pixel of every 3rd row (4 px margin)."""
     sub = g[4:-4:3, 4:-4:3]
-    lap = sub[1:-1, 2:] + sub[1:-1, :-2] - 2.0 * sub[1:-1, 1:-1]
-    return float(1.4826 * np.median(np.abs(lap))) + 1e-6
+    h, w = sub.shape
+    buf = np.empty(max(0, h - 2) * max(0, w - 2), np.float32)
+    n = 0
+    for y in range(1, h - 1):
+        for x in range(1, w - 1):
+            buf[n] = abs(sub[y, x + 1] + sub[y, x - 1] - np.float32(2.0) * sub[y, x])
+            n += 1
+    return np.median(buf[:n]) if n else 0.0
 
 
 def _unit_normals(path: np.ndarray, span: int) -> np.ndarray:
@@ -281,32 +408,94 @@ def _unit_normals(path: np.ndarray, span: int) -> np.ndarray:
 def _profile_background(prof: np.ndarray, step: float, inner: float) -> np.ndarray:
     """(K, S) background under each lateral profile: a per-profile quadratic in the offset
     fitted to the samples with |offset| >= inner (so a contrast-filled vessel's own curved
-    profile, or a brightness gradient, is not mistaken for the tool)."""
-    k, s = prof.shape
+    profile, or a brightness gradient, is not mistaken for the tool); refitted once without
+    the outer samples much darker than the fit (another tool strand, or the same tool lying
+    over itself, beside the path)."""
+    s = prof.shape[1]
     off = (np.arange(s) - s // 2) * step
-    out = np.abs(off) >= inner
-    A = np.stack([np.ones(out.sum()), off[out], off[out] ** 2], axis=1)
-    proj = np.stack([np.ones(s), off, off ** 2], axis=1) @ np.linalg.pinv(A)   # (S, n_out), small
-    return prof[:, out] @ proj.T
+    out = np.nonzero(np.abs(off) >= inner)[0]
+    A = np.stack([np.ones(len(out)), off[out], off[out] ** 2], axis=1)
+    return _quadratic_background(np.ascontiguousarray(prof, dtype=np.float64), out, A,
+                                 np.ascontiguousarray(np.linalg.pinv(A)), off)
+
+
+@njit(cache=True)
+def _quadratic_background(prof, out, A, pinv, off):
+    k, s = prof.shape
+    n = len(out)
+    bg = np.empty((k, s), np.float64)
+    y = np.empty(n, np.float64)
+    r = np.empty(n, np.float64)
+    for i in range(k):
+        for j in range(n):
+            y[j] = prof[i, out[j]]
+        c0 = c1 = c2 = 0.0
+        for j in range(n):
+            c0 += pinv[0, j] * y[j]
+            c1 += pinv[1, j] * y[j]
+            c2 += pinv[2, j] * y[j]
+        for j in range(n):
+            r[j] = abs(y[j] - (c0 + c1 * A[j, 1] + c2 * A[j, 2]))
+        mad = 1.4826 * np.median(r) + 1e-9
+        m = np.zeros((3, 3))
+        v = np.zeros(3)
+        cnt = 0
+        refit = False
+        for j in range(n):
+            if y[j] - (c0 + c1 * A[j, 1] + c2 * A[j, 2]) <= -3.0 * mad:
+                refit = True
+                continue
+            cnt += 1
+            for a in range(3):
+                v[a] += A[j, a] * y[j]
+                for b in range(3):
+                    m[a, b] += A[j, a] * A[j, b]
+        if refit and cnt >= 8:
+            for a in range(3):
+                m[a, a] += 1e-9
+            c = np.linalg.solve(m, v)
+            c0, c1, c2 = c[0], c[1], c[2]
+        for j in range(s):
+            bg[i, j] = c0 + c1 * off[j] + c2 * off[j] * off[j]
+    return bg
 
 
 def _profile_stats(prof: np.ndarray, step: float, bg: np.ndarray):
-    """Per profile: (offset of the dark centroid px, FWHM px, depth) against background bg."""
+    """Per profile: (offset of the dark centroid px, FWHM px, depth) against background bg:
+    depth, the darkest point within +-2.5 px; FWHM, the contiguous run at >= half depth
+    through the centre only (noise dips elsewhere do not count); the centroid of that run."""
+    return _profile_stats_kernel(np.ascontiguousarray(prof, dtype=np.float64),
+                                 np.ascontiguousarray(bg, dtype=np.float64), float(step))
+
+
+@njit(cache=True)
+def _profile_stats_kernel(prof, bg, step):
     k, s = prof.shape
-    dark = bg - prof
     mid = s // 2
-    core = slice(mid - int(2.5 / step), mid + int(2.5 / step) + 1)
-    depth = dark[:, core].max(axis=1)
-    half = dark >= 0.5 * np.maximum(depth, 1e-9)[:, None]
-    # contiguous run through the centre only (noise dips elsewhere do not count)
-    left = np.cumprod(half[:, mid::-1], axis=1).sum(1)
-    right = np.cumprod(half[:, mid:], axis=1).sum(1)
-    width = np.maximum(left + right - 1, 0) * step
-    idx = np.arange(s)[None, :]
-    run = (idx > mid - left[:, None]) & (idx < mid + right[:, None])
-    off = (np.arange(s) - mid) * step
-    wgt = np.clip(dark, 0, None) * run
-    cen = (wgt * off).sum(1) / np.maximum(wgt.sum(1), 1e-9)
+    c = int(2.5 / step)
+    cen = np.zeros(k)
+    width = np.zeros(k)
+    depth = np.empty(k)
+    for i in range(k):
+        dmax = -np.inf
+        for j in range(mid - c, mid + c + 1):
+            dmax = max(dmax, bg[i, j] - prof[i, j])
+        depth[i] = dmax
+        thr = 0.5 * max(dmax, 1e-9)
+        left = 0
+        while mid - left >= 0 and bg[i, mid - left] - prof[i, mid - left] >= thr:
+            left += 1
+        right = 0
+        while mid + right < s and bg[i, mid + right] - prof[i, mid + right] >= thr:
+            right += 1
+        width[i] = max(left + right - 1, 0) * step
+        sw = 0.0
+        so = 0.0
+        for j in range(mid - left + 1, mid + right):
+            wgt = max(bg[i, j] - prof[i, j], 0.0)
+            sw += wgt
+            so += wgt * (j - mid) * step
+        cen[i] = so / max(sw, 1e-9)
     return cen, width, depth
 
 
@@ -327,12 +516,31 @@ def _base_is_last(path: np.ndarray, w: int, h: int, prior_tip_px, near_px: float
 
 
 def _median_filter_1d(v: np.ndarray, k: int) -> np.ndarray:
+    """Running median of v over k samples (k made odd and <= len(v)), edges replicated."""
     if len(v) < 3:
         return v
     k = min(k | 1, (len(v) // 2) * 2 - 1 if len(v) % 2 == 0 else len(v))
-    pad = np.pad(v, k // 2, mode="edge")
-    win = np.lib.stride_tricks.sliding_window_view(pad, k)
-    return np.median(win, axis=1)
+    return _running_median(np.ascontiguousarray(v, dtype=np.float64), k)
+
+
+@njit(cache=True)
+def _running_median(v, k):
+    n = len(v)
+    r = k // 2
+    out = np.empty(n, np.float64)
+    win = np.empty(k, np.float64)
+    for i in range(n):
+        for j in range(k):
+            win[j] = v[min(max(i - r + j, 0), n - 1)]
+        for a in range(1, k):              # insertion sort (k is small)
+            x = win[a]
+            b = a - 1
+            while b >= 0 and win[b] > x:
+                win[b + 1] = win[b]
+                b -= 1
+            win[b + 1] = x
+        out[i] = win[r]
+    return out
 
 
 def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip_px=None,
@@ -345,26 +553,30 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
     when the image alone cannot. Returns WireDetection (found False with a reason).
     """
     t0 = time.perf_counter()
-    grey = to_grey(image)
+    img = np.asarray(image)
+    # an 8-bit grey frame is sampled as it is (the numba kernels read uint8); else float32
+    grey = img if img.dtype == np.uint8 and img.ndim == 2 and min(img.shape) >= 16 else to_grey(image)
     h, w = grey.shape
     if mm_per_px is None:
         mm_per_px = default_mm_per_px(w)
     p = params
     scale = min(1.0, p.work_px / max(h, w))
-    if scale < 1.0:
-        small = cv2.resize(grey, (max(16, round(w * scale)), max(16, round(h * scale))),
-                           interpolation=cv2.INTER_AREA)
+    sw, sh = max(16, round(w * scale)), max(16, round(h * scale))
+    if grey.dtype == np.uint8 and 2 * sw == w and 2 * sh == h:
+        g = _bin2_sqrt(np.ascontiguousarray(grey))          # exact halving (the usual 1024 px frame)
     else:
-        small = grey
-    sx, sy = small.shape[1] / w, small.shape[0] / h
+        small = grey.astype(np.float32, copy=False)
+        if scale < 1.0:
+            small = cv2.resize(small, (sw, sh), interpolation=cv2.INTER_AREA)
+        g = cv2.sqrt(np.maximum(small, 0))
+    sx, sy = g.shape[1] / w, g.shape[0] / h
     work_mmpp = mm_per_px / sx
-    g = cv2.sqrt(np.maximum(small, 0))
     g = cv2.GaussianBlur(g, (0, 0), p.smooth_sigma)
     sigma = _noise_scale(g)
-    z = ridge_response(g) * np.float32(1.0 / sigma)
+    z = _ridge_kernel(g, np.float32(1.0 / sigma))
     t1 = time.perf_counter()
     low = (z > p.z_low).astype(np.uint8)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(low, connectivity=8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(low, 8, cv2.CV_32S, cv2.CCL_GRANA)
     if n <= 1:
         return _not_found("no line-like structure", {"ridge": (t1 - t0) * 1e3})
     # score components: need a seed above z_high and enough extent
@@ -401,7 +613,10 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
             break
         ends = [(int(path_rc[0, 1] + x0), int(path_rc[0, 0] + y0)),
                 (int(path_rc[-1, 1] + x0), int(path_rc[-1, 0] + y0))]
-        if not _link_near(comp_full, box, lab, stats, z, ends, merged, p):
+        if _link_near(comp_full, box, lab, stats, z, ends, merged, p, work_mmpp):
+            continue
+        path_g = path_rc + np.array([y0, x0])
+        if not _link_far(comp_full, box, lab, stats, z, path_g, merged, p, work_mmpp):
             break
     mean_z = float(z[sl][comp].mean())
     t3 = time.perf_counter()
@@ -409,23 +624,65 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
     if len(path_rc) < 3:
         return _not_found("tool too short", timings, mean_z)
     path_w = np.stack([path_rc[:, 1] + x0, path_rc[:, 0] + y0], axis=1).astype(np.float64)
-    path_w = _trim_weak_ends(path_w, cv2.dilate(z, np.ones((3, 3), np.uint8)), p.trim_fraction)
+    path_w = _trim_weak_ends(path_w, z, p.trim_fraction)
     length_mm = float(np.linalg.norm(np.diff(path_w, axis=0), axis=1).sum()) * work_mmpp
     full = np.stack([(path_w[:, 0] + 0.5) / sx - 0.5, (path_w[:, 1] + 0.5) / sy - 0.5], axis=1)
     if length_mm < p.min_length_mm:
         return _not_found(f"tool only {length_mm:.1f} mm long", timings, mean_z, full)
     det = _split_and_refine(grey, full, mm_per_px, prior_tip_px, p, mean_z, timings)
+    if not det.found and "catheter" in det.reason:
+        # the longest skeleton path may have missed the wire where the tool lies over itself
+        det = _best_branch(det, grey, skel, path_rc, (x0, y0), (sx, sy), mm_per_px, work_mmpp,
+                           prior_tip_px, p, mean_z, timings)
     timings["refine"] = (time.perf_counter() - t3) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return det
 
 
-def _trim_weak_ends(path: np.ndarray, zmax: np.ndarray, frac: float, window: int = 25) -> np.ndarray:
-    """Drop path ends whose ridge response is below `frac` of the strongest running median
+def _best_branch(det, grey, skel, path_rc, off, scale, mm_per_px, work_mmpp, prior, p, score, timings):
+    """`det`, or the detection along another skeleton path (to a branch end) that finds a wire
+    ending at that branch end, at least 2 min_wire_mm long, and lying mostly on the branch
+    (nearest the prior tip when there is one)."""
+    has_prior = prior is not None and np.isfinite(prior).all()
+    best, best_d = det, np.inf
+    alts = _branch_paths(skel, path_rc, 2.0 * p.min_wire_mm / work_mmpp)[:6]
+    if not alts:
+        return det
+    off_main = np.ones(skel.shape, np.uint8)
+    off_main[path_rc[:, 0], path_rc[:, 1]] = 0
+    dmain = cv2.distanceTransform(off_main, cv2.DIST_L2, 3)      # working px to the longest path
+    for alt, nb_len in alts:
+        pw = np.stack([alt[:, 1] + off[0], alt[:, 0] + off[1]], axis=1).astype(np.float64)
+        full = np.stack([(pw[:, 0] + 0.5) / scale[0] - 0.5, (pw[:, 1] + 0.5) / scale[1] - 0.5], axis=1)
+        d = _split_and_refine(grey, full, mm_per_px, prior, p, score, timings)
+        if not d.found or np.linalg.norm(d.tip_px - full[-1]) * mm_per_px > p.min_wire_mm:
+            continue
+        wire_px = float(np.linalg.norm(np.diff(d.centerline_px, axis=0), axis=1).sum())
+        if wire_px * mm_per_px < 2.0 * p.min_wire_mm or wire_px > 1.5 * nb_len / scale[0]:
+            continue
+        # the wire lies mostly clear of the longest path, farther than a catheter's width
+        # (where the tool lies over itself, a catheter stretch can read as wire)
+        cx = np.clip(((d.centerline_px[:, 0] + 0.5) * scale[0] - 0.5 - off[0]).astype(int), 0, skel.shape[1] - 1)
+        cy = np.clip(((d.centerline_px[:, 1] + 0.5) * scale[1] - 0.5 - off[1]).astype(int), 0, skel.shape[0] - 1)
+        if float(np.mean(dmain[cy, cx] > p.catheter_max_mm / work_mmpp)) < 0.5:
+            continue
+        dist = float(np.linalg.norm(d.tip_px - prior)) if has_prior else 0.0
+        if dist < best_d:
+            best, best_d = d, dist
+    return best
+
+
+def _trim_weak_ends(path: np.ndarray, z: np.ndarray, frac: float, window: int = 25) -> np.ndarray:
+    """Drop path ends whose ridge response (3 x 3 maximum of z) is below `frac` of the strongest running median
     over the `window` points next to that end (spurs into noise or vessel edges)."""
     if len(path) < 8:
         return path
-    zp = zmax[path[:, 1].astype(int), path[:, 0].astype(int)]
+    h, w = z.shape
+    xi, yi = path[:, 0].astype(int), path[:, 1].astype(int)
+    zp = np.zeros(len(path), np.float32)
+    for dy in (-1, 0, 1):                      # 3 x 3 maximum of z at each path pixel
+        for dx in (-1, 0, 1):
+            zp = np.maximum(zp, z[np.clip(yi + dy, 0, h - 1), np.clip(xi + dx, 0, w - 1)])
     med = _median_filter_1d(zp, 5)
     lo, hi = 0, len(path)
     ref_hi = med[max(0, hi - window):hi].max()
@@ -437,12 +694,14 @@ def _trim_weak_ends(path: np.ndarray, zmax: np.ndarray, frac: float, window: int
     return path[lo:hi]
 
 
-def _link_near(mask, box, lab, stats, z, ends, merged, p: SegmentParams, radius: int = 20) -> bool:
+def _link_near(mask, box, lab, stats, z, ends, merged, p: SegmentParams, work_mmpp: float,
+               radius: int = 20) -> bool:
     """Join into `mask` (in place, `box` grown) the strongest component with a pixel within
     `radius` px of each end point (bridged by a straight line): a wire broken by a low-contrast
     gap (e.g. where it leaves the catheter) stays one path. True when something was joined."""
     h, w = lab.shape
     grew = False
+    link_min_px = p.link_weak_mm / work_mmpp
     for e in ends:
         x0, x1 = max(0, e[0] - radius), min(w, e[0] + radius + 1)
         y0, y1 = max(0, e[1] - radius), min(h, e[1] + radius + 1)
@@ -454,7 +713,9 @@ def _link_near(mask, box, lab, stats, z, ends, merged, p: SegmentParams, radius:
                 continue
             cx, cy, cw, ch = stats[cnd, :4]
             zc = z[cy:cy + ch, cx:cx + cw][lab[cy:cy + ch, cx:cx + cw] == cnd]
-            if zc.max() < p.z_high:
+            # a seed above z_high, or a long weak line (a faint wire beyond the catheter: noise
+            # above z_low is rare and short)
+            if zc.max() < p.z_high and max(cw, ch) < link_min_px:
                 continue
             if zc.sum() > best_s:
                 wy, wx = np.nonzero(win == cnd)
@@ -471,6 +732,63 @@ def _link_near(mask, box, lab, stats, z, ends, merged, p: SegmentParams, radius:
     return grew
 
 
+def _link_far(mask, box, lab, stats, z, path_rc, merged, p: SegmentParams, work_mmpp: float) -> bool:
+    """Join into `mask` (in place, `box` grown) a strong (a z_high seed, or twice min_wire_mm
+    long), elongated component up to
+    `link_far_mm` beyond a path end, its nearest pixel inside a cone around the end's
+    direction and the component not running back towards the end (the wire's radio-opaque
+    tip beyond a faint shaft leaving the catheter). path_rc: (K, 2) int (row, col) of the
+    current path."""
+    h, w = lab.shape
+    radius = int(p.link_far_mm / work_mmpp)
+    min_ext = p.min_wire_mm / work_mmpp
+    cos_cone = np.cos(np.radians(p.link_far_cone_deg))
+    k = min(8, len(path_rc) - 1)
+    grew = False
+    for e_rc, b_rc in ((path_rc[0], path_rc[k]), (path_rc[-1], path_rc[-1 - k])):
+        e = np.array([e_rc[1], e_rc[0]], np.float64)
+        d = e - np.array([b_rc[1], b_rc[0]], np.float64)
+        d /= max(np.linalg.norm(d), 1e-9)
+        x0, x1 = max(0, int(e[0]) - radius), min(w, int(e[0]) + radius + 1)
+        y0, y1 = max(0, int(e[1]) - radius), min(h, int(e[1]) + radius + 1)
+        win = lab[y0:y1, x0:x1]
+        best_c, best_s, best_q = -1, 0.0, None
+        for cnd in np.unique(win):
+            cnd = int(cnd)
+            if cnd == 0 or cnd in merged or stats[cnd, cv2.CC_STAT_AREA] < 6:
+                continue
+            cx, cy, cw, ch = stats[cnd, :4]
+            if max(cw, ch) < min_ext:
+                continue
+            zc = z[cy:cy + ch, cx:cx + cw][lab[cy:cy + ch, cx:cx + cw] == cnd]
+            if (zc.max() < p.z_high and max(cw, ch) < 2.0 * min_ext) or zc.sum() <= best_s:
+                continue
+            wy, wx = np.nonzero(win == cnd)
+            pts = np.stack([wx + x0, wy + y0], axis=1).astype(np.float64)
+            dist = np.linalg.norm(pts - e, axis=1)
+            j = int(np.argmin(dist))
+            if dist[j] > radius or dist[j] < 1.0:
+                continue
+            v = (pts[j] - e) / dist[j]
+            if v @ d < cos_cone:
+                continue
+            near = pts[(np.linalg.norm(pts - pts[j], axis=1) < 10.0)] - pts[j]
+            u = near.mean(axis=0)
+            if np.linalg.norm(u) < 1.0 or (u / np.linalg.norm(u)) @ d < 0.0:
+                continue
+            best_c, best_s, best_q = cnd, float(zc.sum()), (int(pts[j, 0]), int(pts[j, 1]))
+        if best_c > 0:
+            cx, cy, cw, ch = stats[best_c, :4]
+            mask[cy:cy + ch, cx:cx + cw] |= (lab[cy:cy + ch, cx:cx + cw] == best_c).astype(np.uint8)
+            ei = (int(e[0]), int(e[1]))
+            cv2.line(mask, ei, best_q, 1, 1)
+            box[:] = [min(box[0], cx, ei[0]), min(box[1], cy, ei[1]), max(box[2], cx + cw, ei[0] + 1),
+                      max(box[3], cy + ch, ei[1] + 1)]
+            merged.add(best_c)
+            grew = True
+    return grew
+
+
 def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, score, timings) -> WireDetection:
     h, w = grey.shape
     # resample the path every ~1.5 full-res px
@@ -479,9 +797,12 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     m = max(3, int(s[-1] / 1.5) + 1)
     ss = np.linspace(0, s[-1], m)
     path = np.stack([np.interp(ss, s, full[:, 0]), np.interp(ss, s, full[:, 1])], axis=1)
-    # path ends closer to the image border than a lateral profile cannot be classified: cut
-    bd = np.minimum.reduce([path[:, 0], path[:, 1], w - 1 - path[:, 0], h - 1 - path[:, 1]])
-    inner = np.nonzero(bd >= p.profile_half_full + 1.0)[0]
+    # path samples whose lateral profile would leave the image cannot be classified: cut
+    # (the profile runs across the path, so a wire heading into the border keeps its end)
+    nrm = _unit_normals(path, 3)
+    ext = p.profile_half_full * np.abs(nrm) + 2.0 * np.abs(nrm[:, ::-1]) + 1.0   # (K, 2) x, y reach
+    inner = np.nonzero((path[:, 0] >= ext[:, 0]) & (path[:, 1] >= ext[:, 1])
+                       & (path[:, 0] <= w - 1 - ext[:, 0]) & (path[:, 1] <= h - 1 - ext[:, 1]))[0]
     if len(inner) < 3:
         return _not_found("tool only at the image border", timings, score, full)
     path = path[inner[0]:inner[-1] + 1]
@@ -492,6 +813,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     o_in = p.catheter_probe_mm / mm_per_px
     bgp = _profile_background(prof, step, max(o_in + 3.0, p.catheter_max_mm / 2 / mm_per_px + 1.5))
     cen, width, depth = _profile_stats(prof, step, bgp)
+    depth_grey = depth.copy()
     ok = depth > 0
     cen = np.where(ok & (np.abs(cen) < 3.0), cen, 0.0)
     path = path + cen[:, None] * nrm          # sub-pixel centreline
@@ -567,7 +889,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         has_cath, k0 = False, 0
         flip = _base_is_last(path, w, h, prior_tip_px, 15.0 / mm_per_px)
     if flip:
-        path, width_s, nrm = path[::-1], width_s[::-1], -nrm[::-1]
+        path, width_s, nrm, depth_grey = path[::-1], width_s[::-1], -nrm[::-1], depth_grey[::-1]
     tool = path.copy()
     cath_tip = path[k0 - 1] if has_cath and k0 > 0 else np.full(2, np.nan)
     wire = path[k0:]
@@ -576,11 +898,13 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), cath_tip, tool,
                              float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
     wire_width = float(np.median(width_s[k0:]))
-    tip, tdir = _refine_tip(grey, wire, wire_width)
+    tip, tdir, contrast = _refine_tip(grey, wire, wire_width)
     if not np.isfinite(tip).all():
-        tip = wire[-1]
-    if min(tip[0], tip[1], w - 1 - tip[0], h - 1 - tip[1]) < p.profile_half_full + 4.0:
-        # a tip at the border cannot be told from a wire that goes on outside the image
+        tip, contrast = wire[-1], 0.0
+    if min(tip[0], tip[1], w - 1 - tip[0], h - 1 - tip[1]) < p.profile_half_full + 4.0 and not _tip_ends_inside(
+            tip, tdir, contrast, float(np.median(depth_grey[k0:][-8:])), w, h):
+        # a tip at the border cannot be told from a wire that goes on outside the image,
+        # unless the wire visibly ends, with background beyond it inside the image
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), cath_tip, tool,
                              float("nan"), score, "tip at the image border", timings)
     wire = np.concatenate([wire[:-1], tip[None]])
@@ -596,8 +920,18 @@ def _clean_wire_start(cf: np.ndarray, k: int, frac: float, min_n: int) -> int:
     return k + int(ok[0]) if len(ok) else k
 
 
-def _refine_tip(grey: np.ndarray, wire: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel tip: the half-contrast crossing along the wire axis near the path end."""
+def _tip_ends_inside(tip, tdir, contrast: float, depth: float, w: int, h: int) -> bool:
+    """A tip near the border is a real end: the background measured beyond it (up to 10 px
+    along the axis, see `_refine_tip`) lies inside the image and the wire-to-background step
+    is at least half the wire's lateral depth (grey levels)."""
+    q = tip + 10.0 * tdir
+    return bool(contrast > 0.5 * depth > 0 and 0.0 <= q[0] <= w - 1 and 0.0 <= q[1] <= h - 1)
+
+
+def _refine_tip(grey: np.ndarray, wire: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Sub-pixel tip: the half-contrast crossing along the wire axis near the path end.
+    Returns (tip (2,), unit direction (2,), wire-to-background step in grey levels; 0 when no
+    crossing was found and the tip is the path end)."""
     # the axis: a line through the sub-pixel centreline just behind the end (the end
     # sample's own profile is biased), the search starts at the end projected onto it
     k = min(len(wire) - 1, 6)
@@ -620,17 +954,17 @@ def _refine_tip(grey: np.ndarray, wire: np.ndarray, width: float) -> tuple[np.nd
     bg = np.median(prof[sgrid >= 5.0])
     wl = np.median(prof[(sgrid >= -10.0) & (sgrid <= -3.0)])
     if not bg > wl:
-        return end, tdir
+        return end, tdir, 0.0
     half = 0.5 * (bg + wl)
     # first crossing from dark (wire) to bright (background) moving distally from s = -3
     i3 = int(np.searchsorted(sgrid, -3.0))
     idx = np.nonzero(prof[i3:] >= half)[0]
     if not len(idx) or idx[0] == 0:
-        return end, tdir
+        return end, tdir, 0.0
     i = i3 + idx[0] - 1
     f = (half - prof[i]) / max(prof[i + 1] - prof[i], 1e-9)
     s_tip = sgrid[i] + 0.25 * float(np.clip(f, 0, 1))
-    return end + s_tip * tdir, tdir
+    return end + s_tip * tdir, tdir, float(bg - wl)
 
 
 def default_mm_per_px(width_px: int) -> float:

@@ -93,6 +93,17 @@ class DigitalTwin:
             "tip_axes": sh.tip_axes,
         }
 
+    def render_sample(self, seed: int = 999_983):
+        """A frame of the tools as they are, rendered with its own noise seed (the twin's
+        frame sequence is left untouched): for warming up perception."""
+        sh = self.shapes()
+        g, c = self.params.guidewire, self.params.catheter
+        img, _truth = self.renderer.render(sh.guidewire, sh.catheter, g.radius_mm, c.radius_mm,
+                                           roadmap=self.settings.roadmap,
+                                           noise=self.settings.noise, seed=seed,
+                                           bits=self.settings.bits)
+        return img
+
     def source(self) -> "TwinSource":
         return TwinSource(self)
 
