@@ -411,6 +411,9 @@ def with_approach(d: dict, anatomy, step_mm: float = 3.0) -> dict:
     return d
 
 
+MAX_PENDING = 6  # frames held back from the recording at most (while the loop coasts)
+
+
 class _Sinks:
     """Fans loop events and frames out to the recording and the rerun log."""
 
@@ -462,6 +465,8 @@ class _Sinks:
         self.later(self._log_frame, frame, det, tracker, tip_mm, timings, node, self.frames,
                    0 if loop is None else loop.state.replans,
                    None if loop is None else loop.points_px)
+        if len(self.pending) >= MAX_PENDING:  # bounds what a crash (kill -9) can lose
+            self.drain()
 
     def later(self, fn: Callable, *args) -> None:
         """Queue recording/logging work for the next `drain` (kept in order)."""
@@ -584,10 +589,11 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         zero_bend = twin.params.zero_bend_direction
     else:
         from navigator.imaging.sources import open_source
-        from navigator.robot.base import open_robot
+        from navigator.robot.base import DryRunRobot, open_robot
         from navigator.twin.params import load_twin_params
 
-        robot, source = open_robot(cfg.robot), open_source(cfg.source)
+        robot = DryRunRobot() if cfg.robot == "none" else open_robot(cfg.robot)
+        source = open_source(cfg.source)
         zero_bend = load_twin_params("perfect").zero_bend_direction
     exec_plan = execution_plan(plan0, cfg.rotation, zero_bend, anatomy)
     writer = logger = sinks = None

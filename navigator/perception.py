@@ -59,12 +59,14 @@ class Perception:
         self._after = -float("inf")
 
     def _read(self, after: float):
-        """The next frame that arrived after `after`, or a SourceEvent."""
+        """The next frame that arrived after `after` (a file source: its next frame), or a
+        SourceEvent."""
         from navigator.imaging.sources import SourceEvent
 
+        live = getattr(self.source, "live", True)
         for _ in range(self.settings.max_stale_frames):
             item = self.source.read(timeout_s=self.settings.read_timeout_s)
-            if isinstance(item, SourceEvent) or item.timestamp >= after:
+            if isinstance(item, SourceEvent) or not live or item.timestamp >= after:
                 return item
         return item
 
@@ -78,7 +80,9 @@ class Perception:
             return Observation(self.clock(), False, event=item.kind,
                                meta={"message": item.message})
         frame = item
-        arrival = float(frame.meta.get("arrival", frame.timestamp))  # real time
+        read_at = time.monotonic()
+        live = getattr(self.source, "live", True)  # file frames arrive when they are read
+        arrival = float(frame.meta.get("arrival", frame.timestamp if live else read_at))
         moved = after > self._after if self.motion_of is None else bool(self.motion_of(frame))
         self._after = max(self._after, after)
         frame.meta["after_motion"] = moved

@@ -148,3 +148,56 @@ def test_idle_gc_turns_automatic_collection_off_during_the_loop_and_restores_it(
         assert gc.get_count()[0] < 50
         del junk
     assert gc.isenabled()
+
+
+def test_frames_wait_for_the_next_command_but_never_more_than_max_pending():
+    """Recording work is deferred off the command path, yet a crash can lose at most
+    MAX_PENDING frames: the queue drains itself when it is full."""
+    from types import SimpleNamespace
+
+    written = []
+
+    class Writer:
+        def write_frame(self, index, t, image):
+            written.append(index)
+            return f"frames/{index:06d}.png"
+
+        def append_event(self, ev):
+            pass
+
+    sinks = A._Sinks(Writer(), None, None, None, [], lambda: 0.0)
+    track = SimpleNamespace(status="tracking", position=np.zeros(2), covariance=np.eye(2))
+    for i in range(A.MAX_PENDING - 1):
+        frame = SimpleNamespace(timestamp=i * 0.1, image=np.zeros((4, 4), np.uint8),
+                                meta={"index": i})
+        sinks.frame(frame, {"found": False}, track, None, {"segment_ms": 1.0})
+    assert written == []                      # nothing written before the command goes out
+    sinks.frame(SimpleNamespace(timestamp=1.0, image=np.zeros((4, 4), np.uint8),
+                                meta={"index": 99}), {"found": False}, track, None, {})
+    assert written == list(range(A.MAX_PENDING - 1)) + [99]
+    sinks.drain()
+    assert len(written) == A.MAX_PENDING
+
+
+def test_run_follows_a_recorded_feed_with_robot_none_and_stops_at_its_end(tmp_path):
+    """--source images:DIR --robot none: the loop observes the files in order (file frame
+    times are not the loop's clock), logs what it would command, and holds at the end."""
+    import json
+    from pathlib import Path
+
+    from navigator.recording import Recording
+
+    sample = Path(__file__).resolve().parents[1] / "recordings" / "classic-rcca"
+    px = tmp_path / "px.json"
+    px.write_text(json.dumps(Recording.open(sample).session["landmark_pixels"]))
+    res = A.run_navigation(A.RunConfig(anatomy="classic", target="rcca",
+                                       source=f"images:{sample / 'frames'}", robot="none",
+                                       landmarks=px, record=tmp_path / "rec"))
+    s = res.summary()
+    n = len(list((sample / "frames").glob("*.png")))
+    assert s["stop"] == "no_frame" and "end" in s["reason"]
+    assert s["frames"] == n and s["commands"] >= 1
+    # from the frame's reading, not its file time: never longer than the run itself
+    assert 0 < s["latency_ms_max"] <= 1e3 * s["duration_s"]
+    cmds = [e for e in Recording.open(tmp_path / "rec").events() if e.get("type") == "command"]
+    assert len(cmds) == s["commands"]

@@ -46,9 +46,13 @@ class SourceEvent:
 
 
 class FrameSource:
-    """Base class: read() -> Frame | SourceEvent, close(), context manager, iteration."""
+    """Base class: read() -> Frame | SourceEvent, close(), context manager, iteration.
+
+    live: frame timestamps are on the reader's clock (arrival times), so "a frame newer
+    than t" means something; file sources stamp frame times and are played in order."""
 
     spec: str = ""
+    live: bool = False
 
     def read(self, timeout_s: float = 1.0) -> Frame | SourceEvent:
         raise NotImplementedError
@@ -261,6 +265,8 @@ class LiveCaptureSource(FrameSource):
     newest frame (stale ones are dropped), stamps arrival times, and reopens a vanished
     device every `reconnect_s`. `capture_factory(target)` builds the capture object (tests
     pass a fake); default cv2.VideoCapture."""
+
+    live = True
 
     def __init__(self, target, capture_factory: Callable | None = None, reconnect_s: float = 0.5,
                  lost_after_s: float = 1.0):

@@ -169,7 +169,7 @@ class NullRobot(Robot):
 
     def _refuse(self, what: str) -> None:
         raise MotionRefused(f"robot 'none' (replay/offline) refuses {what}: no robot is "
-                            "attached; use --port sim or --port serial:PORT to move")
+                            "attached; use sim or serial:PORT to move")
 
     def move(self, target: AxisPositions, move_id: str) -> None:
         self._refuse(f"move {move_id!r}")
@@ -197,6 +197,23 @@ class NullRobot(Robot):
 
     def close(self) -> None:
         return None
+
+
+class DryRunRobot(NullRobot):
+    """`run --robot none`: nothing is attached, so nothing moves; every move the loop decides
+    is accepted and kept in `moves` (the commands are logged as in a real run), and the
+    status reports the last target. For following a recorded or live feed without a robot."""
+
+    def __init__(self, positions: AxisPositions | None = None):
+        super().__init__(positions)
+        self.moves: list[tuple[str, AxisPositions]] = []
+
+    def status(self) -> RobotStatus:
+        return RobotStatus(state="Idle", positions=self._positions, machine=self._positions)
+
+    def move(self, target: AxisPositions, move_id: str) -> None:
+        self.moves.append((move_id, target))
+        self._positions = target
 
 
 def open_robot(spec: str, config_path: str | Path | None = None, *,

@@ -116,6 +116,7 @@ class TwinSource(FrameSource):
     """Frame source over the twin: every read renders the tools where the motors are now."""
 
     spec = "sim"
+    live = True  # stamped on the twin's clock, which the loop runs on
 
     def __init__(self, twin: DigitalTwin):
         self.twin = twin
