@@ -150,11 +150,13 @@ class LoopState:
     search_base_deg: float = 0.0   # the roll offset that failed at the current trouble spot
     last_axes: dict | None = None  # the last target sent
     catheter_follows: bool = False # corrections move the catheter with the wire
+    catheter_lead_mm: float = 0.0  # the catheter this much closer behind the wire (retries)
 
 
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
+CATHETER_LEAD_MM, LEAD_AFTER_RETRIES = 6.0, 4
 
 
 class Observer(Protocol):
@@ -392,7 +394,8 @@ def target_axes(step: dict, state: LoopState) -> dict:
     out["guidewire_insertion_mm"] += state.insertion_offset_mm
     if state.catheter_follows:  # but never behind the start configuration
         out["catheter_insertion_mm"] = max(
-            out["catheter_insertion_mm"] + state.insertion_offset_mm, state.base["catheter_insertion_mm"])
+            out["catheter_insertion_mm"] + state.insertion_offset_mm + state.catheter_lead_mm,
+            state.base["catheter_insertion_mm"])
     out["guidewire_rotation_deg"] += state.roll_offset_deg
     if state.catheter_follows:
         out["catheter_rotation_deg"] += state.roll_offset_deg
@@ -619,7 +622,17 @@ class NavigationLoop:
                 st.insertion_offset_mm += dec.shortfall_mm
             elif dec.kind == "replan":
                 if not self._replan(obs, axes):
-                    return PLAN_FAILED, "replanning from the observed tip found no path"
+                    self.fresh_arrival = None
+                    if st.replans >= lim.max_replans:
+                        return PLAN_FAILED, "replanning from the observed tip found no path"
+                    # no route from here: search the rolls again on the current plan, from
+                    # a base turned by a quarter turn (the replans count bounds this)
+                    st.roll_offset_deg += 90.0
+                    st.retries = 0
+                    self._emit("search_again", roll_offset_deg=st.roll_offset_deg,
+                               replans=st.replans)
+                    self._retry(axes)
+                    arrival = None
                 if self.fresh_arrival is not None:
                     arrival, self.fresh_arrival = self.fresh_arrival, None
             self._stall_window(obs, dec, k)
@@ -676,6 +689,7 @@ class NavigationLoop:
             st.search_base_deg = st.roll_offset_deg
         st.trouble_step = max(st.trouble_step, st.step)
         st.roll_offset_deg = st.search_base_deg + RETRY_ROLLS_DEG[st.retries % len(RETRY_ROLLS_DEG)]
+        st.catheter_lead_mm = CATHETER_LEAD_MM if st.retries >= LEAD_AFTER_RETRIES else 0.0
         st.retries += 1
         g = st.good_step
         back = self._back_axes(axes)
@@ -745,6 +759,7 @@ class NavigationLoop:
         wrong branch), pull the tools back into the route (as a retry does) and plan again
         from the tip seen there. The new plan's steps start at the axes it was planned at."""
         st = self.state
+        self.fresh_arrival = None
         if self._replan_from(obs, axes, st.step + 1):
             return True
         if self.replan_fn is None or st.good_step < 0 or st.replans >= self.limits.max_replans:

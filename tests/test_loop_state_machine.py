@@ -171,8 +171,16 @@ def test_large_deviation_replans_from_observed_tip_and_rebases_steps():
 def test_replan_that_finds_nothing_stops_with_plan_failed():
     clock, robot = Clock(), FakeRobot()
     obs = TipFollowsInsertion(robot, clock, lateral_mm=4.0)
-    out = make_loop(robot, obs, clock, replan=lambda s, d: None, max_retries=1).run()
+    events = []
+    loop = make_loop(robot, obs, clock, replan=lambda s, d: None, max_retries=1, max_replans=3)
+    loop.sink = events.append
+    out = loop.run()
     assert out.stop == L.PLAN_FAILED and robot.held
+    # before giving up, the rolls were searched again from turned bases, bounded by max_replans
+    again = [e for e in events if e["type"] == "search_again"]
+    assert len(again) >= 1 and out.replans >= 3
+    first = events.index(again[0])
+    assert any(e["type"] == "retry" for e in events[first:])  # and the search did run
 
 
 def test_replan_inside_a_wrong_branch_pulls_back_into_the_route_and_plans_from_there():
@@ -475,3 +483,25 @@ def test_steps_the_tip_cannot_be_observed_run_open_loop_only_a_few_in_a_row():
     assert out.stop == L.TIP_LOST and "not observable for 4 steps" in out.reason
     assert len(robot.moves) == 4 and robot.held
     assert L.decide_blind(1, 3, L.LoopLimits(max_blind_steps=3)).kind == "continue"
+
+
+def test_after_the_first_rolls_fail_the_catheter_backs_the_wire_closer():
+    """The roll search turns both tools; from the LEAD_AFTER_RETRIES-th attempt on the
+    following catheter also comes CATHETER_LEAD_MM closer behind the wire (its angled tip
+    directs the wire), and stays there once the search succeeds."""
+    clock, robot = Clock(), RollRobot()
+    plan = straight_plan(n=7)
+    plan["execution"] = {"follow_gap_mm": 12.0}
+    for s in plan["steps"]:
+        s["absolute"]["catheter_insertion_mm"] = max(
+            0.0, s["absolute"]["guidewire_insertion_mm"] - 12.0)
+    out = make_loop(robot, RollSensitiveTip(robot, clock), clock, plan=plan).run()
+    assert out.stop == L.GOAL
+    retries = [d for d in out.decisions if d["kind"] == "retry"]
+    assert len(retries) > L.LEAD_AFTER_RETRIES  # -45 deg is the 6th roll tried
+    last = robot.moves[-1][1]
+    assert last.catheter_insertion_mm == pytest.approx(
+        last.guidewire_insertion_mm - 12.0 + L.CATHETER_LEAD_MM)
+    early = [m[1] for m in robot.moves if "retry1-" in m[0]]
+    assert all(m.guidewire_insertion_mm - m.catheter_insertion_mm >= 12.0 - 1e-9 for m in early
+               if m.catheter_insertion_mm > 0)
