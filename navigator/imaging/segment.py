@@ -694,40 +694,58 @@ def _trim_weak_ends(path: np.ndarray, z: np.ndarray, frac: float, window: int = 
     return path[lo:hi]
 
 
+def _candidates(lab, stats, z, merged, e, radius: int):
+    """The components not yet merged (6 px or more) with a pixel in the box of `radius` px
+    around e (x, y): yields (label, (cx, cy, cw, ch), z values, window pixels (N, 2) x, y)."""
+    h, w = lab.shape
+    x0, x1 = max(0, int(e[0]) - radius), min(w, int(e[0]) + radius + 1)
+    y0, y1 = max(0, int(e[1]) - radius), min(h, int(e[1]) + radius + 1)
+    win = lab[y0:y1, x0:x1]
+    for cnd in np.unique(win):
+        cnd = int(cnd)
+        if cnd == 0 or cnd in merged or stats[cnd, cv2.CC_STAT_AREA] < 6:
+            continue
+        cx, cy, cw, ch = (int(v) for v in stats[cnd, :4])
+        zc = z[cy:cy + ch, cx:cx + cw][lab[cy:cy + ch, cx:cx + cw] == cnd]
+
+        def pixels(c=cnd):
+            wy, wx = np.nonzero(win == c)
+            return np.stack([wx + x0, wy + y0], axis=1)
+
+        yield cnd, (cx, cy, cw, ch), zc, pixels
+
+
+def _merge(mask, box, lab, stats, merged, c: int, e, q) -> None:
+    """Join component c into `mask` (in place) bridged by a line from end e to its pixel q
+    (both (x, y) int); grow `box`."""
+    cx, cy, cw, ch = stats[c, :4]
+    mask[cy:cy + ch, cx:cx + cw] |= (lab[cy:cy + ch, cx:cx + cw] == c).astype(np.uint8)
+    cv2.line(mask, e, q, 1, 1)
+    box[:] = [min(box[0], cx, e[0]), min(box[1], cy, e[1]), max(box[2], cx + cw, e[0] + 1),
+              max(box[3], cy + ch, e[1] + 1)]
+    merged.add(c)
+
+
 def _link_near(mask, box, lab, stats, z, ends, merged, p: SegmentParams, work_mmpp: float,
                radius: int = 20) -> bool:
     """Join into `mask` (in place, `box` grown) the strongest component with a pixel within
     `radius` px of each end point (bridged by a straight line): a wire broken by a low-contrast
     gap (e.g. where it leaves the catheter) stays one path. True when something was joined."""
-    h, w = lab.shape
     grew = False
     link_min_px = p.link_weak_mm / work_mmpp
     for e in ends:
-        x0, x1 = max(0, e[0] - radius), min(w, e[0] + radius + 1)
-        y0, y1 = max(0, e[1] - radius), min(h, e[1] + radius + 1)
-        win = lab[y0:y1, x0:x1]
         best_c, best_s, best_q = -1, 0.0, None
-        for cnd in np.unique(win):
-            cnd = int(cnd)
-            if cnd == 0 or cnd in merged or stats[cnd, cv2.CC_STAT_AREA] < 6:
-                continue
-            cx, cy, cw, ch = stats[cnd, :4]
-            zc = z[cy:cy + ch, cx:cx + cw][lab[cy:cy + ch, cx:cx + cw] == cnd]
+        for cnd, (_cx, _cy, cw, ch), zc, pixels in _candidates(lab, stats, z, merged, e, radius):
             # a seed above z_high, or a long weak line (a faint wire beyond the catheter: noise
             # above z_low is rare and short)
             if zc.max() < p.z_high and max(cw, ch) < link_min_px:
                 continue
             if zc.sum() > best_s:
-                wy, wx = np.nonzero(win == cnd)
-                k = np.argmin((wx + x0 - e[0]) ** 2 + (wy + y0 - e[1]) ** 2)
-                best_c, best_s, best_q = cnd, float(zc.sum()), (int(wx[k] + x0), int(wy[k] + y0))
+                pts = pixels()
+                k = np.argmin(((pts - np.asarray(e)) ** 2).sum(axis=1))
+                best_c, best_s, best_q = cnd, float(zc.sum()), (int(pts[k, 0]), int(pts[k, 1]))
         if best_c > 0:
-            cx, cy, cw, ch = stats[best_c, :4]
-            mask[cy:cy + ch, cx:cx + cw] |= (lab[cy:cy + ch, cx:cx + cw] == best_c).astype(np.uint8)
-            cv2.line(mask, e, best_q, 1, 1)
-            box[:] = [min(box[0], cx, e[0]), min(box[1], cy, e[1]), max(box[2], cx + cw, e[0] + 1),
-                      max(box[3], cy + ch, e[1] + 1)]
-            merged.add(best_c)
+            _merge(mask, box, lab, stats, merged, best_c, (int(e[0]), int(e[1])), best_q)
             grew = True
     return grew
 
@@ -739,7 +757,6 @@ def _link_far(mask, box, lab, stats, z, path_rc, merged, p: SegmentParams, work_
     direction and the component not running back towards the end (the wire's radio-opaque
     tip beyond a faint shaft leaving the catheter). path_rc: (K, 2) int (row, col) of the
     current path."""
-    h, w = lab.shape
     radius = int(p.link_far_mm / work_mmpp)
     min_ext = p.min_wire_mm / work_mmpp
     cos_cone = np.cos(np.radians(p.link_far_cone_deg))
@@ -749,22 +766,13 @@ def _link_far(mask, box, lab, stats, z, path_rc, merged, p: SegmentParams, work_
         e = np.array([e_rc[1], e_rc[0]], np.float64)
         d = e - np.array([b_rc[1], b_rc[0]], np.float64)
         d /= max(np.linalg.norm(d), 1e-9)
-        x0, x1 = max(0, int(e[0]) - radius), min(w, int(e[0]) + radius + 1)
-        y0, y1 = max(0, int(e[1]) - radius), min(h, int(e[1]) + radius + 1)
-        win = lab[y0:y1, x0:x1]
         best_c, best_s, best_q = -1, 0.0, None
-        for cnd in np.unique(win):
-            cnd = int(cnd)
-            if cnd == 0 or cnd in merged or stats[cnd, cv2.CC_STAT_AREA] < 6:
-                continue
-            cx, cy, cw, ch = stats[cnd, :4]
+        for cnd, (_cx, _cy, cw, ch), zc, pixels in _candidates(lab, stats, z, merged, e, radius):
             if max(cw, ch) < min_ext:
                 continue
-            zc = z[cy:cy + ch, cx:cx + cw][lab[cy:cy + ch, cx:cx + cw] == cnd]
             if (zc.max() < p.z_high and max(cw, ch) < 2.0 * min_ext) or zc.sum() <= best_s:
                 continue
-            wy, wx = np.nonzero(win == cnd)
-            pts = np.stack([wx + x0, wy + y0], axis=1).astype(np.float64)
+            pts = pixels().astype(np.float64)
             dist = np.linalg.norm(pts - e, axis=1)
             j = int(np.argmin(dist))
             if dist[j] > radius or dist[j] < 1.0:
@@ -778,13 +786,7 @@ def _link_far(mask, box, lab, stats, z, path_rc, merged, p: SegmentParams, work_
                 continue
             best_c, best_s, best_q = cnd, float(zc.sum()), (int(pts[j, 0]), int(pts[j, 1]))
         if best_c > 0:
-            cx, cy, cw, ch = stats[best_c, :4]
-            mask[cy:cy + ch, cx:cx + cw] |= (lab[cy:cy + ch, cx:cx + cw] == best_c).astype(np.uint8)
-            ei = (int(e[0]), int(e[1]))
-            cv2.line(mask, ei, best_q, 1, 1)
-            box[:] = [min(box[0], cx, ei[0]), min(box[1], cy, ei[1]), max(box[2], cx + cw, ei[0] + 1),
-                      max(box[3], cy + ch, ei[1] + 1)]
-            merged.add(best_c)
+            _merge(mask, box, lab, stats, merged, best_c, (int(e[0]), int(e[1])), best_q)
             grew = True
     return grew
 
