@@ -19,7 +19,12 @@ What the tip is compared with (all in the image, mm at the isocentre):
 Leaving the corridor starts a closed-loop roll search (retry): both tools are pulled back
 behind the last step that was in the corridor, then further until the tip is seen back in
 it, turned by the next RETRY_ROLLS_DEG offset (nearest first), and advanced step by step;
-after max_retries the loop replans from the observed tip. Every target is clamped to the
+after max_retries the loop replans from the observed tip (from back in the route when no
+route leaves from the tip; when none does there either, the roll search starts over from a
+turned base, up to max_replans). From the fifth retry on, the following catheter comes
+CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the wire fed
+(stall_mm) is retried the same way, its useless insertion taken back; at most
+max_blind_steps steps in a row run without seeing the tip. Every target is clamped to the
 start configuration before it is sent, split into moves of bounded size, and never sent
 twice in a row; move ids are unique.
 """
