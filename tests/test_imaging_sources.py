@@ -204,7 +204,10 @@ def test_camera_that_disappears_is_lost_then_reconnected_and_only_new_frames_are
     try:
         first = src.read(timeout_s=2.0)
         assert isinstance(first, Frame) and first.image.shape == (32, 48)
-        time.sleep(0.3)                                  # the device delivers its frames and dies
+        deadline = time.monotonic() + 10.0               # the device delivers its frames unread
+        while FakeCapture.alive.is_set() and time.monotonic() < deadline:   # ... and dies
+            time.sleep(0.01)
+        assert not FakeCapture.alive.is_set(), "the fake device never ran out of frames"
         kinds = []
         for _ in range(50):
             item = src.read(timeout_s=0.5)

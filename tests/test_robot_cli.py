@@ -123,18 +123,25 @@ def test_bench_robot_smoke_prints_both_streaming_methods(capsys):
     assert "character counting" in out and "send-response" in out and "RX overflows 0" in out
 
 
-def test_ctrl_c_inside_a_cli_command_holds_the_robot_then_aborts(fast_cfg):
+def test_ctrl_c_inside_a_cli_command_holds_the_robot_then_aborts():
     from navigator.robot.base import AxisPositions
     from navigator.robot.cli import _run
 
     seen = []
 
     def fn(robot):
-        seen.append(robot.simulator)
-        robot.move(AxisPositions(guidewire_insertion_mm=20.0), "cli-ctrl-c")
-        assert robot.simulator.wait_state("Run", 5)
+        # keep the simulator running after _run closes the robot, so that the '!' written
+        # just before the close is read by its thread (stopped here at the end instead)
+        sim, robot.simulator = robot.simulator, None
+        seen.append(sim)
+        robot.move(AxisPositions(guidewire_insertion_mm=20.0), "cli-ctrl-c")  # 2.5 s, real time
+        assert sim.wait_state("Run", 5)
         raise KeyboardInterrupt
 
-    with pytest.raises(KeyboardInterrupt):
-        _run("sim", fast_cfg, fn)
-    assert b"!" in seen[0].received_realtime()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _run("sim", str(DEFAULT_PATH), fn)
+        assert seen[0].wait_for(lambda s: b"!" in s.received_realtime(), 10)
+    finally:
+        for sim in seen:
+            sim.stop()

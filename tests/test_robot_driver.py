@@ -2,11 +2,13 @@
 
 After each injected fault: the robot ends held (fault latched, feed hold sent, motion
 refused), no motion line was sent twice (the simulator logs what it received), and the
-error says what happened. Time runs 50x faster in the simulator; waits are event-based.
+error says what happened. Time runs 50x faster in the simulator (2x in the mid-move
+tests, so that a loaded machine cannot finish the move first); waits are event-based.
 """
 
 import _thread
 import re
+import signal
 import threading
 import time
 from collections import Counter
@@ -17,7 +19,7 @@ from navigator.errors import RobotError
 from navigator.robot.base import AxisPositions, MotionRefused, NullRobot, open_robot
 from navigator.robot.config import load_config
 from navigator.robot.driver import GrblHalRobot
-from navigator.robot.simulator import SimulatedController
+from navigator.robot.simulator import BANNER, SimulatedController
 
 SPEEDUP = 50.0
 
@@ -63,10 +65,21 @@ def assert_held(robot, sim, *, hold_delivered=True):
     assert_no_motion_sent_twice(sim)
 
 
-FAR = AxisPositions(guidewire_insertion_mm=20.0, catheter_insertion_mm=20.0)  # 2.5 s real, 50 ms sim
+FAR = AxisPositions(guidewire_insertion_mm=20.0, catheter_insertion_mm=20.0)  # 2.5 s simulated
+SLOW = 2.0  # speedup for mid-move tests: FAR lasts 1.25 s real, so a loaded CI machine
+#             cannot finish it before the test sees Run and injects its fault
+
+
+@pytest.fixture
+def slow_rig():
+    robot, sim = make_rig(speedup=SLOW)
+    robot.connect()
+    yield robot, sim
+    robot.close()
 
 
 def start_long_move(robot, sim, move_id="long"):
+    assert sim.speedup <= SLOW, "use slow_rig: at 50x the move is over in 50 ms"
     robot.move(FAR, move_id)
     assert sim.wait_state("Run", 5)
 
@@ -137,8 +150,8 @@ def test_inverse_time_feed_mode_sends_g93_and_arrives():
         robot.close()
 
 
-def test_hold_stops_and_resume_finishes_the_move(rig):
-    robot, sim = rig
+def test_hold_stops_and_resume_finishes_the_move(slow_rig):
+    robot, sim = slow_rig
     start_long_move(robot, sim)
     robot.hold()
     assert sim.wait_for(lambda s: s._state == "Hold" and s._v == 0, 5)
@@ -171,17 +184,18 @@ def test_jog_and_jog_cancel(rig):
     robot.jog(AxisPositions(guidewire_insertion_mm=2.0))
     robot.wait_idle(10)
     assert sim.machine_positions().guidewire_insertion_mm == pytest.approx(2.0)
-    robot.jog(AxisPositions(guidewire_insertion_mm=20.0))
+    robot.jog(AxisPositions(guidewire_insertion_mm=20.0), feed=12.0)  # 2 s real: still jogging
     assert sim.wait_for(lambda s: s._pos[0] > 3.0, 5)  # jogging
     robot.jog_cancel()
     assert sim.state == "Idle" and b"\x18" not in sim.received_realtime()[1:]
+    assert not robot.held, robot.fault  # stopping short of the jog target is not a fault
     assert 2.0 < sim.machine_positions().guidewire_insertion_mm < 22.0
 
 
 def test_jog_cancel_that_leaves_the_controller_in_jog_falls_back_to_reset_and_unlock(rig):
     robot, sim = rig
     sim.ignore_jog_cancel = True
-    robot.jog(AxisPositions(catheter_insertion_mm=24.0), feed=60.0)
+    robot.jog(AxisPositions(catheter_insertion_mm=24.0), feed=5.0)  # 5.8 s real >> jog_cancel_s
     assert sim.wait_state("Jog", 5)
     robot.jog_cancel()
     assert any("still in Jog" in w for w in robot.warnings)
@@ -207,13 +221,21 @@ def test_sticky_error_is_cleared_so_the_next_line_runs(rig):
 def test_simulator_models_the_sticky_error_itself():
     import serial
 
+    banner, expected = BANNER.encode(), [b"error:20", b"error:20", b"ok", b"ok"]
+
     cfg = fast_config()
     sim = SimulatedController(cfg, speedup=SPEEDUP)
     port = serial.Serial(sim.start(), timeout=0.5)
     try:
         port.write(b"G5\nG1 X1 F100\n\nG1 X1 F100\n")
-        replies = [port.readline().strip() for _ in range(5)]
-        assert replies[1:] == [b"error:20", b"error:20", b"ok", b"ok"]
+        # the power-up banner is only seen if it reached the pty after pyserial's open
+        # flushed the input, so read until four replies (not the banner) have come
+        replies, deadline = [], time.monotonic() + 10.0
+        while sum(r != banner for r in replies) < 4 and time.monotonic() < deadline:
+            line = port.readline().strip()
+            if line:
+                replies.append(line)
+        assert replies in ([banner] + expected, expected), replies
     finally:
         port.close()
         sim.stop()
@@ -282,8 +304,8 @@ def test_a_few_missed_status_replies_are_tolerated(rig):
     assert not robot.held
 
 
-def test_no_status_replies_at_all_holds_with_stale_status_error(rig):
-    robot, sim = rig
+def test_no_status_replies_at_all_holds_with_stale_status_error(slow_rig):
+    robot, sim = slow_rig
     start_long_move(robot, sim)
     sim.miss_status(10**9)
     with pytest.raises(RobotError, match="no status report for"):
@@ -291,8 +313,8 @@ def test_no_status_replies_at_all_holds_with_stale_status_error(rig):
     assert_held(robot, sim)
 
 
-def test_controller_stall_mid_move_holds(rig):
-    robot, sim = rig
+def test_controller_stall_mid_move_holds(slow_rig):
+    robot, sim = slow_rig
     start_long_move(robot, sim)
     sim.stall(None)
     with pytest.raises(RobotError, match="no status report for .* stalled"):
@@ -301,8 +323,8 @@ def test_controller_stall_mid_move_holds(rig):
     assert sim.wait_for(lambda s: b"!" in bytes(s._stall_buf), 5)
 
 
-def test_disconnect_mid_move_holds_and_reports_lost_link(rig):
-    robot, sim = rig
+def test_disconnect_mid_move_holds_and_reports_lost_link(slow_rig):
+    robot, sim = slow_rig
     start_long_move(robot, sim)
     sim.disconnect()
     with pytest.raises(RobotError, match="lost link|no status report"):
@@ -311,8 +333,8 @@ def test_disconnect_mid_move_holds_and_reports_lost_link(rig):
     assert motion_lines(sim) == [motion_lines(sim)[0]]
 
 
-def test_alarm_mid_move_holds_and_recover_unlocks(rig):
-    robot, sim = rig
+def test_alarm_mid_move_holds_and_recover_unlocks(slow_rig):
+    robot, sim = slow_rig
     start_long_move(robot, sim)
     sim.raise_alarm(1)
     with pytest.raises(RobotError, match=r"ALARM:1 \(hard limit"):
@@ -325,8 +347,8 @@ def test_alarm_mid_move_holds_and_recover_unlocks(rig):
     assert robot.wait_idle(10).positions.guidewire_insertion_mm == 1.0
 
 
-def test_controller_reset_mid_move_holds_and_says_reset(rig):
-    robot, sim = rig
+def test_controller_reset_mid_move_holds_and_says_reset(slow_rig):
+    robot, sim = slow_rig
     start_long_move(robot, sim)
     sim.controller_reset()
     with pytest.raises(RobotError, match="reset"):
@@ -357,7 +379,7 @@ def test_soft_limit_on_the_controller_raises_alarm_and_holds():
 
 def test_move_refused_by_the_controller_is_reported_with_its_error(rig):
     robot, sim = rig
-    robot.jog(AxisPositions(catheter_insertion_mm=20.0), feed=60.0)
+    robot.jog(AxisPositions(catheter_insertion_mm=20.0), feed=5.0)  # 4.8 s real: still jogging
     assert sim.wait_state("Jog", 5)
     robot.move(AxisPositions(guidewire_insertion_mm=1.0), "during-jog")
     with pytest.raises(RobotError, match=r"refused move 'during-jog'.*error:9"):
@@ -367,9 +389,12 @@ def test_move_refused_by_the_controller_is_reported_with_its_error(rig):
 
 
 def test_ctrl_c_during_wait_holds_the_robot_before_the_interrupt_propagates():
-    robot, sim = make_rig(speedup=2.0)  # a 1.2 s move: the interrupt lands mid-move
-    robot.connect()
+    robot, sim = make_rig(speedup=1.0)  # a 2.5 s move: the interrupt lands mid-move
+    # started in the background by a shell, Python inherits SIGINT ignored and
+    # interrupt_main() then does nothing: install the handler Ctrl-C has in a terminal
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
+        robot.connect()
         start_long_move(robot, sim)
         threading.Timer(0.05, _thread.interrupt_main).start()
         with pytest.raises(KeyboardInterrupt):
@@ -380,6 +405,7 @@ def test_ctrl_c_during_wait_holds_the_robot_before_the_interrupt_propagates():
         assert_held(robot, sim)
     finally:
         robot.close()
+        signal.signal(signal.SIGINT, previous)
 
 
 # ----------------------------------------------------------------------------- connect refusals

@@ -101,6 +101,7 @@ class GrblHalRobot(Robot):
         self._banner_seq = 0
         self._expect_banner = False
         self._connected = False
+        self._link_lost = False  # set by _lost_link, cleared by connect()
         self._alarm: int | None = None
         self._target: AxisPositions | None = None
         self._index: dict[str, int] = {}
@@ -126,6 +127,7 @@ class GrblHalRobot(Robot):
             raise RobotError(f"cannot open robot port {self.port!r}: {err}. Check the cable "
                              "and --port (serial:PORT, sim or none)") from None
         self._stop.clear()
+        self._link_lost = False
         self._drain_input(0.1)  # a banner printed before we opened is stale
         self._start_thread(self._reader, "robot-reader")
         try:
@@ -377,6 +379,7 @@ class GrblHalRobot(Robot):
 
     def _lost_link(self, why: str) -> None:
         with self._cv:
+            self._link_lost = True
             self._flush_pending("link lost")
             self._set_fault(f"lost link to {self.port}: {why}")
 
@@ -672,7 +675,7 @@ class GrblHalRobot(Robot):
     def recover(self, unlock: bool = True) -> RobotStatus:
         """Soft reset, unlock an alarm ($X), resync the position and clear the fault."""
         reader_alive = any(t.name == "robot-reader" and t.is_alive() for t in self._threads)
-        if self._ser is None or not reader_alive:
+        if self._ser is None or self._link_lost or not reader_alive:
             raise RobotError(f"cannot recover: the link to {self.port} is down; close() and "
                              "connect() again (the fault stays latched), then recover()")
         with self._lock:
@@ -735,6 +738,8 @@ class GrblHalRobot(Robot):
 
     def jog_cancel(self) -> None:
         """0x85; if the controller stays in Jog (a known GRBL failure), reset and unlock."""
+        with self._lock:
+            self._target = None  # it stops short of the jog target: no idle position check
         t0 = time.monotonic()
         self._try_write(P.RT_JOG_CANCEL)
         deadline = t0 + self.config.jog_cancel_s
