@@ -162,6 +162,16 @@ class LoopState:
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 CATHETER_LEAD_MM, LEAD_AFTER_RETRIES = 6.0, 4
+ROLL_WRAP_DEG = 540.0  # a roll offset beyond this is taken back by whole turns (the robot's
+                       # rotation travel is a few turns; the tip's roll repeats every turn)
+
+
+def wrap_roll(offset_deg: float) -> float:
+    """The roll offset (deg), less whole turns once it is beyond ROLL_WRAP_DEG: within
+    (-180, 180] then, the same tip orientation."""
+    if abs(offset_deg) <= ROLL_WRAP_DEG:
+        return offset_deg
+    return offset_deg - 360.0 * round(offset_deg / 360.0)
 
 
 class Observer(Protocol):
@@ -529,6 +539,9 @@ class NavigationLoop:
         axes = dict(axes)
         for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):  # limits before sending
             axes[a] = max(axes[a], self.limits.min_insertion_mm)
+        # the catheter never leads the wire (its tip would lose the wire's support)
+        axes["catheter_insertion_mm"] = min(axes["catheter_insertion_mm"],
+                                            axes["guidewire_insertion_mm"])
         prev = st.last_axes or dict.fromkeys(AXES, 0.0)
         if all(abs(axes[a] - prev[a]) < 1e-6 for a in AXES) and st.last_axes is not None:
             self._emit("skipped", move_id=move_id, reason="same target as the last move")
@@ -632,7 +645,7 @@ class NavigationLoop:
                         return PLAN_FAILED, "replanning from the observed tip found no path"
                     # no route from here: search the rolls again on the current plan, from
                     # a base turned by a quarter turn (the replans count bounds this)
-                    st.roll_offset_deg += 90.0
+                    st.roll_offset_deg = wrap_roll(st.roll_offset_deg + 90.0)
                     st.retries = 0
                     self._emit("search_again", roll_offset_deg=st.roll_offset_deg,
                                replans=st.replans)
@@ -663,7 +676,7 @@ class NavigationLoop:
         the tip is looked for anew; the turn stays for the next steps."""
         st = self.state
         st.looks += 1
-        st.roll_offset_deg += self.limits.look_roll_deg
+        st.roll_offset_deg = wrap_roll(st.roll_offset_deg + self.limits.look_roll_deg)
         self._emit("look", attempt=st.looks, roll_offset_deg=st.roll_offset_deg)
 
     def _back_axes(self, axes: dict) -> dict:
@@ -693,7 +706,8 @@ class NavigationLoop:
         if st.retries == 0:
             st.search_base_deg = st.roll_offset_deg
         st.trouble_step = max(st.trouble_step, st.step)
-        st.roll_offset_deg = st.search_base_deg + RETRY_ROLLS_DEG[st.retries % len(RETRY_ROLLS_DEG)]
+        st.roll_offset_deg = wrap_roll(
+            st.search_base_deg + RETRY_ROLLS_DEG[st.retries % len(RETRY_ROLLS_DEG)])
         st.catheter_lead_mm = CATHETER_LEAD_MM if st.retries >= LEAD_AFTER_RETRIES else 0.0
         st.retries += 1
         g = st.good_step
@@ -791,9 +805,14 @@ class NavigationLoop:
                    start_mm=list(map(float, obs.tip_mm)))
         if new is None or len(plan_steps(new)) == 0:
             return False
+        self._set_plan(new)
+        # the new steps start where the tools are: target_axes adds the offsets back
         st.base = {a: axes[a] for a in AXES}
         st.base["guidewire_insertion_mm"] -= st.insertion_offset_mm
+        st.base["guidewire_rotation_deg"] -= st.roll_offset_deg
+        if st.catheter_follows:
+            st.base["catheter_insertion_mm"] -= st.insertion_offset_mm + st.catheter_lead_mm
+            st.base["catheter_rotation_deg"] -= st.roll_offset_deg
         st.step = 0
         st.step_corrections = 0
-        self._set_plan(new)
         return True

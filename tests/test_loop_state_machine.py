@@ -505,3 +505,39 @@ def test_after_the_first_rolls_fail_the_catheter_backs_the_wire_closer():
     early = [m[1] for m in robot.moves if "retry1-" in m[0]]
     assert all(m.guidewire_insertion_mm - m.catheter_insertion_mm >= 12.0 - 1e-9 for m in early
                if m.catheter_insertion_mm > 0)
+
+
+def test_roll_offsets_are_taken_back_by_whole_turns_beyond_the_wrap():
+    """Searches and looks add up turns; the robot's rotation travel is a few turns, so an
+    offset beyond ROLL_WRAP_DEG comes back by whole turns (same tip orientation)."""
+    assert L.wrap_roll(90.0) == 90.0 and L.wrap_roll(-450.0) == -450.0
+    for deg in (585.0, 1125.0, -700.0):
+        w = L.wrap_roll(deg)
+        assert -180.0 <= w <= 180.0 and (deg - w) % 360.0 == pytest.approx(0.0)
+
+
+def test_a_new_plan_starts_where_the_tools_are_without_doubling_roll_or_catheter_offsets():
+    """After a retry turned the tools (+15 deg) and corrections moved them, the replanned
+    steps continue from the tools' pose: the roll is not added twice and the following
+    catheter stays behind the wire."""
+    clock, robot = Clock(), RollRobot()
+    obs = TipFollowsInsertion(robot, clock, lateral_mm=4.0)
+
+    def replan(start_mm, direction):
+        obs.lateral = 0.0
+        plan = straight_plan(n=5)
+        plan["execution"] = {"follow_gap_mm": 10.0}
+        for n in plan["nodes"]:
+            n["point"][2] += start_mm[2]
+        for s in plan["steps"]:
+            s["absolute"]["catheter_insertion_mm"] = max(
+                0.0, s["absolute"]["guidewire_insertion_mm"] - 10.0)
+        return plan
+
+    plan = straight_plan(n=6)
+    plan["execution"] = {"follow_gap_mm": 10.0}
+    out = make_loop(robot, obs, clock, plan=plan, replan=replan, max_retries=1).run()
+    assert out.replans == 1
+    new = [m[1] for m in robot.moves if m[0].startswith("plan1-")]
+    assert new and all(m.guidewire_rotation_deg == pytest.approx(15.0) for m in new)
+    assert all(m.catheter_insertion_mm <= m.guidewire_insertion_mm + 1e-9 for _id, m in robot.moves)
