@@ -359,9 +359,9 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         return Decision("replan", k, f"tip {side:.2f} mm beside the route (corridor "
                         f"{tol:.1f} mm)", dev, short)
     arc_mm = tip_arc_mm(path_px, k, short, mm_per_px) if path_px is not None else float("nan")
-    # wire fed that the tip did not follow (a tip seen further back, e.g. measured on a
-    # wandering route, is no advance but no stall either); nan: no window open
-    buckled = state.feed_mm - max(arc_mm - state.window_arc_mm, 0.0)
+    # wire fed that the tip did not follow; a stall needs that much wire fed (a tip merely
+    # seen further back, e.g. measured on a wandering route, is none); nan: no window open
+    buckled = state.feed_mm - (arc_mm - state.window_arc_mm)
     if buckled > limits.stall_mm and state.feed_mm > limits.stall_mm and short > limits.correct_mm:
         stall = (f"tip stalls: {state.feed_mm:.1f} mm of wire fed, the tip advanced "
                  f"{arc_mm - state.window_arc_mm:.1f} mm")
