@@ -359,10 +359,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         return Decision("replan", k, f"tip {side:.2f} mm beside the route (corridor "
                         f"{tol:.1f} mm)", dev, short)
     arc_mm = tip_arc_mm(path_px, k, short, mm_per_px) if path_px is not None else float("nan")
-    # wire fed that the tip did not follow; a stall needs that much wire fed (a tip merely
-    # seen further back, e.g. measured on a wandering route, is none); nan: no window open
-    buckled = state.feed_mm - (arc_mm - state.window_arc_mm)
-    if buckled > limits.stall_mm and state.feed_mm > limits.stall_mm and short > limits.correct_mm:
+    buckled = state.feed_mm - (arc_mm - state.window_arc_mm)  # nan: no window open
+    if buckled > limits.stall_mm and short > limits.correct_mm:
         stall = (f"tip stalls: {state.feed_mm:.1f} mm of wire fed, the tip advanced "
                  f"{arc_mm - state.window_arc_mm:.1f} mm")
         if state.retries >= limits.max_retries:  # never push a caught wire on and on

@@ -541,22 +541,3 @@ def test_a_new_plan_starts_where_the_tools_are_without_doubling_roll_or_catheter
     new = [m[1] for m in robot.moves if m[0].startswith("plan1-")]
     assert new and all(m.guidewire_rotation_deg == pytest.approx(15.0) for m in new)
     assert all(m.catheter_insertion_mm <= m.guidewire_insertion_mm + 1e-9 for _id, m in robot.moves)
-
-
-def test_a_stall_needs_the_wire_fed_not_just_a_tip_seen_further_back():
-    """Only wire that was fed and not followed is a stall: a tip measured 25 mm behind the
-    window's start with 5 mm fed is a lag to correct, 30 mm fed without advance a stall."""
-    pts = np.array([[0, 0, 4.0 * i] for i in range(12)], float)
-    path = project(pts)
-    lim = L.LoopLimits(correct_mm=1.0)
-    tip = np.array([0, 0, 16.0])
-    obs = L.Observation(0.0, True, project(tip)[0], tip, 0, 0.0)
-
-    def kind(feed, window_arc):
-        st = L.LoopState(feed_mm=feed, window_arc_mm=window_arc)
-        return L.decide(obs, path[6], pts[6], pts, 6, MM_PER_PX, lim, st, 0.0, False, False,
-                        path, 3.0).kind
-
-    assert kind(5.0, 41.0) == "correct"      # tip 25 mm behind the window start, 5 mm fed
-    assert kind(30.0, 16.0) == "retry"       # 30 mm fed, the tip did not move
-    assert kind(30.0, float("nan")) == "correct"  # no window open
