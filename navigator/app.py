@@ -187,6 +187,16 @@ def observability(carm, min_exposed_mm: float = 8.0, margin_px: float = 10.0):
     return observable
 
 
+def near_edge(carm, margin_px: float = 40.0):
+    """near(px): the pixel lies within `margin_px` of the detector's edge (or outside it)."""
+    w, h = carm.detector_px
+
+    def near(px) -> bool:
+        return not (margin_px <= px[0] < w - margin_px and margin_px <= px[1] < h - margin_px)
+
+    return near
+
+
 def node_radii(anatomy, points: np.ndarray) -> np.ndarray:
     """(N,) mm: the local vessel radius at each point (N,3) (`regions.local_radius`: half
     the chord across the lumen from the nearest wall point), batched on the compiled
@@ -669,7 +679,8 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               replan=replan if cfg.closed_loop else None, limits=limits,
                               sink=sinks.event, observable=observability(carm),
                               node_radius=lambda pts: node_radii(anatomy, pts), clock=clock,
-                              idle=lambda: (sinks.drain(), collector.step()))
+                              idle=lambda: (sinks.drain(), collector.step()),
+                              near_edge=near_edge(carm))
         loop_ref.append(loop)
         say(f"executing {len(exec_plan['steps'])} steps "
             f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")

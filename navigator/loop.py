@@ -145,6 +145,7 @@ class LoopState:
     window_arc_mm: float = float("nan")  # the tip's place along the route then (nan: closed)
     looks: int = 0                 # wire turns since the tip was last seen
     blind_steps: int = 0           # steps in a row where the tip could not be observed
+    lost_at_edge: int = 0          # 1: the tip was last seen near the image border
     commands: int = 0
     last_seen: float = 0.0         # monotonic time the tip was last found
     last_frame: float = 0.0        # monotonic time of the last frame
@@ -323,6 +324,10 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
             return Decision("hold", k, f"no frame for {now - state.last_frame:.2f} s"
                             f" ({obs.event or 'timeout'})", stop=NO_FRAME)
         if lost_for > limits.tip_lost_s:
+            if state.lost_at_edge and state.retries < limits.max_retries:
+                return Decision("retry", k, f"tip not seen for {lost_for:.2f} s, last seen at "
+                                "the image border (it left the view): retract and rotate "
+                                f"(attempt {state.retries + 1} of {limits.max_retries})")
             if state.looks < limits.max_looks:
                 return Decision("look", k, f"tip not seen for {lost_for:.2f} s: turn the wire "
                                 f"by {limits.look_roll_deg:g} deg to show its tip (look "
@@ -448,7 +453,8 @@ class NavigationLoop:
     clock: the time decisions are taken on (the frames' clock: monotonic for live sources,
     the twin's simulated time); wall: real time, for latencies and durations. idle: work
     that must not delay a command (writing and logging frames), called after each move is
-    sent, while the robot moves, and once at the end.
+    sent, while the robot moves, and once at the end. near_edge: (2,) px -> bool, a tip seen
+    there and then lost has left the view: the loop retracts instead of turning the wire.
     """
 
     def __init__(self, robot, observer: Observer, plan, project: Callable,
@@ -458,8 +464,10 @@ class NavigationLoop:
                  wall: Callable[[], float] = time.monotonic,
                  observable: Callable[[np.ndarray, dict], bool] | None = None,
                  node_radius: Callable[[np.ndarray], np.ndarray] | None = None,
-                 idle: Callable[[], None] | None = None):
+                 idle: Callable[[], None] | None = None,
+                 near_edge: Callable[[np.ndarray], bool] | None = None):
         self.idle = idle or (lambda: None)
+        self.near_edge = near_edge or (lambda px: False)
         self.observable = observable or (lambda px, axes: True)
         self.node_radius = node_radius or (lambda pts: np.zeros(len(pts)))
         self.robot, self.observer, self.project = robot, observer, project
@@ -489,7 +497,7 @@ class NavigationLoop:
         st = self.state
         return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections,
                 "step_corrections": st.step_corrections, "looks": st.looks,
-                "blind_steps": st.blind_steps,
+                "blind_steps": st.blind_steps, "lost_at_edge": st.lost_at_edge,
                 "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm}
 
     def _emit(self, kind: str, **data) -> None:
@@ -579,6 +587,9 @@ class NavigationLoop:
                 st.last_seen = now
             if obs.found:
                 st.looks = 0
+                st.lost_at_edge = int(bool(self.near_edge(np.asarray(obs.tip_px, float))))
+            elif obs.meta.get("at_border"):  # the segmenter saw the wire run into the edge
+                st.lost_at_edge = 1
             if not expect and not obs.found and obs.event == "":
                 st.blind_steps += 1
                 dec = decide_blind(k, st.blind_steps, lim)

@@ -71,7 +71,7 @@ class Perception:
         return item
 
     def observe(self, after: float) -> Observation:
-        from navigator.imaging.segment import segment_wire
+        from navigator.imaging.segment import AT_BORDER, segment_wire
         from navigator.imaging.sources import SourceEvent
         from navigator.registration import back_project
 
@@ -115,4 +115,4 @@ class Perception:
             self.on_frame(frame, det, track, tip_mm, timings)
         return Observation(frame.timestamp, found, tip_px, tip_mm, index, arrival,
                            meta={"timings": timings, "track": track.status,
-                                 "reason": det.reason})
+                                 "reason": det.reason, "at_border": det.reason == AT_BORDER})

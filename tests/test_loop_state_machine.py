@@ -541,3 +541,28 @@ def test_a_new_plan_starts_where_the_tools_are_without_doubling_roll_or_catheter
     new = [m[1] for m in robot.moves if m[0].startswith("plan1-")]
     assert new and all(m.guidewire_rotation_deg == pytest.approx(15.0) for m in new)
     assert all(m.catheter_insertion_mm <= m.guidewire_insertion_mm + 1e-9 for _id, m in robot.moves)
+
+
+def test_a_tip_lost_at_the_image_border_is_retracted_not_turned_in_place():
+    """Past z = 10 mm the tip leaves the view unless the wire is rolled by +15 deg: the
+    loop, which last saw it at the border, retracts and rotates (a retry) instead of
+    turning it in place (a look), and reaches the goal."""
+    clock, robot = Clock(), RollRobot()
+
+    class LeavesTheView(TipFollowsInsertion):
+        def observe(self, after):
+            self.visible = lambda i: robot.insertion <= 10.0 or abs(robot.rotation - 15.0) < 1e-6
+            return super().observe(after)
+
+    plan = straight_plan(n=5)
+    goal = np.asarray(plan["nodes"][-1]["point"], float)
+    loop = L.NavigationLoop(
+        robot, LeavesTheView(robot, clock), plan, project, MM_PER_PX,
+        at_goal=lambda m, p: m is not None and np.linalg.norm(m - goal) < 0.5,
+        limits=L.LoopLimits(tip_lost_s=0.3), clock=clock,
+        near_edge=lambda px: px[1] >= 14.0)  # z >= 7 mm: the bottom of this little view
+    out = loop.run()
+    kinds = [d["kind"] for d in out.decisions]
+    assert out.stop == L.GOAL
+    assert "retry" in kinds and "look" not in kinds
+    assert any("image border" in d["reason"] for d in out.decisions if d["kind"] == "retry")

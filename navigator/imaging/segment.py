@@ -70,6 +70,9 @@ class SegmentParams:
     profile_half_full: float = 14.0 # lateral profile half-length (full-res px)
 
 
+AT_BORDER = "tip at the image border"  # not found: the wire runs into the image's edge
+
+
 @dataclass(frozen=True)
 class WireDetection:
     """Result of `segment_wire`. Pixels (col, row) of the input image; nan when not found."""
@@ -908,7 +911,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         # a tip at the border cannot be told from a wire that goes on outside the image,
         # unless the wire visibly ends, with background beyond it inside the image
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), cath_tip, tool,
-                             float("nan"), score, "tip at the image border", timings)
+                             float("nan"), score, AT_BORDER, timings)
     wire = np.concatenate([wire[:-1], tip[None]])
     return WireDetection(True, tip, wire, tdir, cath_tip, tool, wire_width, score, "", timings)
 
