@@ -677,7 +677,7 @@ class NavigationLoop:
         on_time = dec.kind == "continue" and abs(dec.shortfall_mm) <= self.limits.correct_mm
         if obs.found and obs.tip_px is not None and (
                 on_time or dec.kind == "skip" or not np.isfinite(st.window_arc_mm)):
-            lag = along_path_shortfall_px(obs.tip_px, self.points_px, k) * self.mm_per_px
+            lag = dec.lag_mm if np.isfinite(dec.lag_mm) else dec.shortfall_mm  # as decided
             st.window_arc_mm = tip_arc_mm(self.points_px, k, lag, self.mm_per_px)
             st.feed_mm = 0.0
 

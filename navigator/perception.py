@@ -56,6 +56,7 @@ class Perception:
         self.last_tip_mm: np.ndarray | None = None
         self.frames = 0
         self.motion_of = motion_of
+        self.live = getattr(source, "live", True)  # file frames arrive when they are read
         self._after = -float("inf")
 
     def _read(self, after: float):
@@ -63,10 +64,9 @@ class Perception:
         SourceEvent."""
         from navigator.imaging.sources import SourceEvent
 
-        live = getattr(self.source, "live", True)
         for _ in range(self.settings.max_stale_frames):
             item = self.source.read(timeout_s=self.settings.read_timeout_s)
-            if isinstance(item, SourceEvent) or not live or item.timestamp >= after:
+            if isinstance(item, SourceEvent) or not self.live or item.timestamp >= after:
                 return item
         return item
 
@@ -81,8 +81,7 @@ class Perception:
                                meta={"message": item.message})
         frame = item
         read_at = time.monotonic()
-        live = getattr(self.source, "live", True)  # file frames arrive when they are read
-        arrival = float(frame.meta.get("arrival", frame.timestamp if live else read_at))
+        arrival = float(frame.meta.get("arrival", frame.timestamp if self.live else read_at))
         moved = after > self._after if self.motion_of is None else bool(self.motion_of(frame))
         self._after = max(self._after, after)
         frame.meta["after_motion"] = moved
