@@ -78,6 +78,7 @@ class RunResult:
             "duration_s": round(o.duration_s, 3), "frames": self.frames,
             "latency_ms_median": round(float(np.median(lat)), 2) if lat.size else None,
             "latency_ms_max": round(float(lat.max()), 2) if lat.size else None,
+            "latency_over_budget": int((lat > LATENCY_BUDGET_MS).sum()),
             "replan_ms_max": round(max(o.replan_ms), 2) if o.replan_ms else None,
             "stage_ms": {k: round(v, 2) for k, v in self.stage_ms.items()},
             "true_tip_error_mm_max": (round(float(max(self.true_tip_error_mm)), 3)
@@ -235,6 +236,22 @@ def true_in_goal_faces(anatomy, target: str, tip_mm: np.ndarray) -> bool:
     return bool(goal[int(np.asarray(face)[0])])
 
 
+def wrong_branch_checker(anatomy, target: str):
+    """in_wrong_branch(tip_mm (3,)) -> bool: the tip's nearest wall face lies in an avoid
+    region (a branch not on the way to `target`, its ostium included): no route starts there."""
+    from navigator.geometry import closest_points
+    from navigator.planning.planner import context
+
+    ctx = context(anatomy)
+    _goal, avoid = ctx.masks_for(anatomy, target.upper(), None)
+
+    def in_wrong_branch(tip_mm) -> bool:
+        _q, face, _d = closest_points(ctx.S, np.asarray(tip_mm, float).reshape(1, 3))
+        return bool(avoid[int(np.asarray(face)[0])])
+
+    return in_wrong_branch
+
+
 def inside_point(anatomy, p: np.ndarray, depth_mm: float = 1.0) -> np.ndarray:
     """The point `depth_mm` inside the lumen from the wall point nearest p (a back-projected
     tip with registration error may lie just outside the wall)."""
@@ -271,6 +288,7 @@ def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndar
 MAX_EXCURSION_MM = 1.0
 PLAN_ATTEMPTS = 4
 REPLAN_ATTEMPTS = 2
+LATENCY_BUDGET_MS = 50.0  # frame arrival to command out (issue: per-frame latency budget)
 REPLAN_BUDGET_S = 0.030  # the planner's share of the 50 ms replanning budget
 PLAN_CHUNK = 1000        # iterations grown between two looks at the deadline
 
@@ -677,8 +695,9 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               mm_per_px=float(carm.mm_per_px_at_isocentre),
                               at_goal=goal_checker(anatomy, cfg.target, registration, carm),
                               replan=replan if cfg.closed_loop else None, limits=limits,
-                              sink=sinks.event, observable=observability(carm),
+                              sink=sinks.event, observable=observability(carm, limits.min_exposed_mm),
                               node_radius=lambda pts: node_radii(anatomy, pts), clock=clock,
+                              in_wrong_branch=wrong_branch_checker(anatomy, cfg.target),
                               idle=lambda: (sinks.drain(), collector.step()),
                               near_edge=near_edge(carm))
         loop_ref.append(loop)

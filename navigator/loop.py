@@ -93,6 +93,9 @@ class LoopLimits:
     max_steps: int = 400           # commands sent, corrections included
     min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
                                    # the robot's travel starts there and it refuses below)
+    min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
+                                   # a following catheter (a wire pulled back into it by the
+                                   # retractions can be neither seen nor steered)
 
     def __post_init__(self) -> None:
         if not 0 < self.correct_mm <= self.replan_mm <= self.max_deviation_mm:
@@ -138,6 +141,8 @@ class LoopState:
     step: int = 0                  # index of the plan step to execute next
     insertion_offset_mm: float = 0.0
     base: dict = field(default_factory=lambda: dict.fromkeys(AXES, 0.0))
+    catheter_floor_mm: float = 0.0  # a following catheter never goes behind where it was
+                                    # when the plan started (absolute, mm)
     replans: int = 0
     corrections: int = 0
     step_corrections: int = 0      # corrections at the current step
@@ -415,7 +420,7 @@ def target_axes(step: dict, state: LoopState) -> dict:
     if state.catheter_follows:  # but never behind the start configuration
         out["catheter_insertion_mm"] = max(
             out["catheter_insertion_mm"] + state.insertion_offset_mm + state.catheter_lead_mm,
-            state.base["catheter_insertion_mm"])
+            state.catheter_floor_mm)
     out["guidewire_rotation_deg"] += state.roll_offset_deg
     if state.catheter_follows:
         out["catheter_rotation_deg"] += state.roll_offset_deg
@@ -455,6 +460,8 @@ class NavigationLoop:
     that must not delay a command (writing and logging frames), called after each move is
     sent, while the robot moves, and once at the end. near_edge: (2,) px -> bool, a tip seen
     there and then lost has left the view: the loop retracts instead of turning the wire.
+    in_wrong_branch: (3,) mm -> bool, the tip lies in a branch off the route (no route
+    starts there): when replanning fails there, the tools are pulled back until it is out.
     """
 
     def __init__(self, robot, observer: Observer, plan, project: Callable,
@@ -465,8 +472,10 @@ class NavigationLoop:
                  observable: Callable[[np.ndarray, dict], bool] | None = None,
                  node_radius: Callable[[np.ndarray], np.ndarray] | None = None,
                  idle: Callable[[], None] | None = None,
-                 near_edge: Callable[[np.ndarray], bool] | None = None):
+                 near_edge: Callable[[np.ndarray], bool] | None = None,
+                 in_wrong_branch: Callable[[np.ndarray], bool] | None = None):
         self.idle = idle or (lambda: None)
+        self.in_wrong_branch = in_wrong_branch or (lambda tip_mm: False)
         self.near_edge = near_edge or (lambda px: False)
         self.observable = observable or (lambda px, axes: True)
         self.node_radius = node_radius or (lambda pts: np.zeros(len(pts)))
@@ -699,7 +708,7 @@ class NavigationLoop:
         back["guidewire_insertion_mm"] = max(back["guidewire_insertion_mm"] - lim.retract_mm, floor)
         if st.catheter_follows:
             back["catheter_insertion_mm"] = max(back["catheter_insertion_mm"] - lim.retract_mm,
-                                                st.base["catheter_insertion_mm"], floor)
+                                                st.catheter_floor_mm, floor)
         back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],
                                             back["guidewire_insertion_mm"])
         prev = st.last_axes or axes
@@ -754,10 +763,11 @@ class NavigationLoop:
         st.good_step = j - 1
         self._emit("skip", to_node=j, insertion_offset_mm=st.insertion_offset_mm)
 
-    def _retract_into_route(self, back: dict) -> dict:
+    def _retract_into_route(self, back: dict, leave_branch: bool = False) -> dict:
         """Keep pulling both tools back by `retract_step_mm` while the observed tip is still
         outside the route's corridor (a tip left in a wrong branch's ostium turns into it
-        again), at most `retract_max_mm` more; stops at the start or when the tip is not
+        again), or with `leave_branch` (replanning: no route starts there) in a wrong
+        branch, at most `retract_max_mm` more; stops at the start or when the tip is not
         seen. Every look is logged ("retract_check") with its inputs."""
         st, lim = self.state, self.limits
         extra = 0.0
@@ -767,10 +777,11 @@ class NavigationLoop:
                 break
             excess, _side, tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
                                                    self.mm_per_px, lim)
+            wrong = leave_branch and obs.tip_mm is not None and self.in_wrong_branch(obs.tip_mm)
             self._emit("retract_check", frame_index=obs.frame_index,
                        tip_px=list(map(float, obs.tip_px)), excess_mm=excess,
-                       corridor_mm=tol, extra_mm=extra)
-            if excess <= 0 or back["guidewire_insertion_mm"] <= lim.min_insertion_mm:
+                       corridor_mm=tol, extra_mm=extra, wrong_branch=wrong)
+            if (excess <= 0 and not wrong) or back["guidewire_insertion_mm"] <= lim.min_insertion_mm:
                 break
             nxt = dict(back)
             for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):
@@ -787,7 +798,9 @@ class NavigationLoop:
     def _replan(self, obs: Observation, axes: dict) -> bool:
         """Plan again from the observed tip; when no route leaves from there (a tip inside a
         wrong branch), pull the tools back into the route (as a retry does) and plan again
-        from the tip seen there. The new plan's steps start at the axes it was planned at."""
+        from the tip seen there; when that fails with the tip in a wrong branch, pull back
+        until it is out (`in_wrong_branch`) and plan once more. The new plan's steps start
+        at the axes it was planned at."""
         st = self.state
         self.fresh_arrival = None
         if self._replan_from(obs, axes, st.step + 1):
@@ -797,9 +810,22 @@ class NavigationLoop:
         back = self._back_axes(axes)
         self._command(back, f"plan{st.replans}-replan-back-c{st.commands}", None)
         back = self._retract_into_route(back)
-        again = self.observer.observe(after=self.clock())
-        self.fresh_arrival = again.arrival or None  # the next command is decided on this frame
+        again = self._look_again()
+        if again.found and self._replan_from(again, back, st.good_step + 1):
+            return True
+        # still no route: a tip left in a wrong branch is pulled out of it, once
+        if (not again.found or again.tip_mm is None or not self.in_wrong_branch(again.tip_mm)
+                or st.replans >= self.limits.max_replans):
+            return False
+        back = self._retract_into_route(back, leave_branch=True)
+        again = self._look_again()
         return bool(again.found) and self._replan_from(again, back, st.good_step + 1)
+
+    def _look_again(self) -> Observation:
+        """A frame after the retraction; the next command is decided on it."""
+        again = self.observer.observe(after=self.clock())
+        self.fresh_arrival = again.arrival or None
+        return again
 
     def _replan_from(self, obs: Observation, axes: dict, k: int) -> bool:
         """Plan from the observed tip along the route's direction at node k."""
@@ -821,8 +847,13 @@ class NavigationLoop:
         st.base = {a: axes[a] for a in AXES}
         st.base["guidewire_insertion_mm"] -= st.insertion_offset_mm
         st.base["guidewire_rotation_deg"] -= st.roll_offset_deg
-        if st.catheter_follows:
-            st.base["catheter_insertion_mm"] -= st.insertion_offset_mm + st.catheter_lead_mm
+        if st.catheter_follows:  # with the wire out of it (retractions may have pulled it in)
+            lim = self.limits
+            out = min(axes["catheter_insertion_mm"],
+                      axes["guidewire_insertion_mm"] - lim.min_exposed_mm)
+            st.catheter_floor_mm = max(out, lim.min_insertion_mm)
+            st.base["catheter_insertion_mm"] = (st.catheter_floor_mm - st.insertion_offset_mm
+                                                - st.catheter_lead_mm)
             st.base["catheter_rotation_deg"] -= st.roll_offset_deg
         st.step = 0
         st.step_corrections = 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -50,6 +51,7 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
                                   "corrections", "replans",
                                   "commands",
                                   "latency_ms_median", "latency_ms_max", "replan_ms_max",
+                                  "latency_over_budget",
                                   "true_tip_error_mm_max", "steps", "frames")})
     row["stage_ms"] = s["stage_ms"]
     row["tracking_error_mm_max"] = an["tracking_error_mm"].get("max")
@@ -77,6 +79,7 @@ def _agg(rows: list[dict]) -> dict:
             "replans_mean": stat("replans", np.mean),
             "latency_ms_median": stat("latency_ms_median", np.median),
             "latency_ms_max": stat("latency_ms_max", max),
+            "commands_over_latency_budget": stat("latency_over_budget", sum),
             "replan_ms_max": stat("replan_ms_max", max),
             "commands_mean": stat("commands", np.mean),
             **{f"{k}_median": _stage(rows, k) for k in STAGES}}
@@ -102,6 +105,7 @@ def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tasks = [(a, t, s, m) for a in anatomies for t in targets for s in range(seeds) for m in modes]
+    probe = stall_probe()
     try:
         if jobs > 1 and len(tasks) > 1:
             with ProcessPoolExecutor(max_workers=jobs) as ex:
@@ -115,7 +119,23 @@ def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
     return {"rows": rows, "modes": {m: _agg([r for r in rows if r["mode"] == m]) for m in modes},
             "aim": {"success_rate": 1.0, "tracking_error_mm_max": 0.64, "latency_ms_max": 50.0,
                     "replan_ms_max": 50.0},
-            "recordings": None if tmp is not None else str(out)}
+            "recordings": None if tmp is not None else str(out), "machine": probe}
+
+
+def stall_probe(seconds: float = 3.0) -> dict:
+    """How often and how long this machine stops a busy Python loop (VM steal, scheduling):
+    the gaps of over 10 ms between consecutive clock reads over `seconds`, before the runs.
+    Such a stop inside a run shows as a frame-to-command latency over budget (the VM's
+    stops count as CPU time too, so no clock inside the guest can tell them apart)."""
+    t_end = time.perf_counter() + seconds
+    last, gaps = time.perf_counter(), []
+    while last < t_end:
+        now = time.perf_counter()
+        if now - last > 0.010:
+            gaps.append((now - last) * 1e3)
+        last = now
+    return {"probe_s": seconds, "stops_over_10_ms": len(gaps),
+            "longest_stop_ms": round(max(gaps), 1) if gaps else 0.0}
 
 
 def print_table(res: dict) -> None:
@@ -141,3 +161,8 @@ def print_table(res: dict) -> None:
     for k in keys:
         t.add_row(k, *[str(res["modes"][m][k]) for m in res["modes"]])
     c.print(t)
+    m = res.get("machine")
+    if m:
+        c.print(f"machine: a busy loop of {m['probe_s']:g} s before the runs was stopped "
+                f"{m['stops_over_10_ms']} times for over 10 ms, the longest "
+                f"{m['longest_stop_ms']} ms")

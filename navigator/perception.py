@@ -27,6 +27,10 @@ class PerceptionSettings:
     max_stale_frames: int = 30
     motion_std_px: float = 60.0   # tip jump expected across one commanded motion (~12 mm;
                                   # the gate then passes jumps up to ~45 mm, a whole move)
+    tool_end_std_mm: float = 4.0  # only the catheter seen: its distal end stands for the tip
+                                  # (a wire out of it but unseen is curled or foreshortened
+                                  # there), this uncertain; None: the tip is not seen
+    tool_end_gate_mm: float = 12.0  # ... if within this of the tracker's prediction
 
 
 class Perception:
@@ -93,10 +97,11 @@ class Perception:
             pred_px, _ = self.tracker.predict(frame.timestamp)
         det = segment_wire(frame.image, self.mm_per_px, prior_tip_px=pred_px)
         t1 = time.perf_counter()
-        track = self.tracker.update(frame.timestamp, det.tip_px if det.found else None)
+        z, std = (det.tip_px, None) if det.found else self._tool_end(det, pred_px)
+        track = self.tracker.update(frame.timestamp, z, std)
         t2 = time.perf_counter()
-        found = bool(det.found and track.accepted)
-        tip_px = np.asarray(det.tip_px, float) if found else None
+        found = bool(z is not None and track.accepted)
+        tip_px = np.asarray(z, float) if found else None
         tip_mm = None
         if found:
             tip_mm = back_project(tip_px, self.carm, self.registration,
@@ -114,4 +119,23 @@ class Perception:
             self.on_frame(frame, det, track, tip_mm, timings)
         return Observation(frame.timestamp, found, tip_px, tip_mm, index, arrival,
                            meta={"timings": timings, "track": track.status,
-                                 "reason": det.reason, "at_border": det.reason == AT_BORDER})
+                                 "reason": det.reason, "at_border": det.reason == AT_BORDER,
+                                 "tip_from": None if not found else
+                                 ("wire" if det.found else "catheter_end")})
+
+    def _tool_end(self, det, pred_px) -> tuple[np.ndarray | None, float | None]:
+        """(z (2,) px, std px) when only the catheter was seen and a track predicts the tip:
+        the tool path's end nearest the prediction, if within tool_end_gate_mm of it; else
+        (None, None)."""
+        from navigator.imaging.segment import CATHETER_ONLY
+
+        std_mm = self.settings.tool_end_std_mm
+        tool = det.tool_px
+        if (std_mm is None or pred_px is None or not det.reason.startswith(CATHETER_ONLY)
+                or tool is None or len(tool) < 2):
+            return None, None
+        ends = np.asarray(tool, float)[[0, -1]]
+        gap = np.linalg.norm(ends - np.asarray(pred_px, float), axis=1)
+        if gap.min() * self.mm_per_px > self.settings.tool_end_gate_mm:
+            return None, None
+        return ends[int(np.argmin(gap))], std_mm / self.mm_per_px

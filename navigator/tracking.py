@@ -106,8 +106,9 @@ class TipTracker:
         P = F @ self._kf.P @ F.T + Q
         return x[:d].copy(), P[:d, :d].copy()
 
-    def update(self, t: float, z: np.ndarray | None) -> TrackState:
-        """Advance to time t (s) and fuse detection z (d,) (None or nan: missed)."""
+    def update(self, t: float, z: np.ndarray | None, std: float | None = None) -> TrackState:
+        """Advance to time t (s) and fuse detection z (d,) (None or nan: missed), of noise
+        `std` (px or mm; None: meas_std)."""
         d = self.dim
         has_z = z is not None and np.all(np.isfinite(z))
         z = None if not has_z else np.asarray(z, dtype=np.float64).reshape(d)
@@ -129,11 +130,12 @@ class TipTracker:
         m2 = float("nan")
         accepted = False
         if z is not None:
+            R = self._kf.R if std is None else std ** 2 * np.eye(d)
             y = z - self._kf.H @ self._kf.x
-            S = self._kf.H @ self._kf.P @ self._kf.H.T + self._kf.R
+            S = self._kf.H @ self._kf.P @ self._kf.H.T + R
             m2 = float(y @ np.linalg.solve(S, y))          # squared Mahalanobis distance
             if m2 <= self.gate_chi2:
-                self._kf.update(z)
+                self._kf.update(z, R=R)
                 accepted = True
                 self._t_last_accept = t
         if not accepted and t - self._t_last_accept > self.lost_after_s:

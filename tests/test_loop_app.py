@@ -91,8 +91,10 @@ def test_bench_loop_smoke_runs_one_closed_run_and_reports_stage_latency(tmp_path
     row = one_run("classic", "rcca", 0, "closed", str(tmp_path), max_steps=6)
     assert row.get("stop") and "error" not in row
     assert row["stage_ms"]["segment_ms"] > 0 and row["commands"] >= 1
+    assert 0 <= row["latency_over_budget"] <= row["commands"]
     agg = _agg([row])
     assert agg["runs"] == 1 and agg["segment_ms_median"] is not None
+    assert agg["commands_over_latency_budget"] == row["latency_over_budget"]
 
 
 def test_perception_marks_the_first_frame_after_each_motion_and_replay_reads_the_mark():
@@ -201,3 +203,53 @@ def test_run_follows_a_recorded_feed_with_robot_none_and_stops_at_its_end(tmp_pa
     assert 0 < s["latency_ms_max"] <= 1e3 * s["duration_s"]
     cmds = [e for e in Recording.open(tmp_path / "rec").events() if e.get("type") == "command"]
     assert len(cmds) == s["commands"]
+
+
+def test_stall_probe_counts_the_stops_of_a_busy_loop(monkeypatch):
+    from navigator import loop_bench
+
+    ticks = iter([0.0, 0.0, 0.001, 0.031, 0.032, 0.0325, 0.0505])
+    monkeypatch.setattr(loop_bench.time, "perf_counter", lambda: next(ticks))
+    probe = loop_bench.stall_probe(seconds=0.05)
+    assert probe["stops_over_10_ms"] == 2          # 30 ms and 18 ms; the 1 ms steps are not
+    assert probe["longest_stop_ms"] == 30.0
+
+
+def _line_frame(width_px: int, seed: int) -> np.ndarray:
+    import cv2
+
+    a = np.full((1024, 1024), 180, np.uint8)
+    cv2.line(a, (300, 900), (600, 500), 70, width_px, cv2.LINE_AA)
+    noise = np.random.default_rng(seed).normal(0, 2, a.shape)
+    return np.clip(cv2.GaussianBlur(a, (0, 0), 1.0) + noise, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("std_mm, gate_mm", [(4.0, 12.0), (None, 12.0), (4.0, 0.05)])
+def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_track(
+        std_mm, gate_mm):
+    """A thin wire ending at (600, 500) starts the track; then only a catheter-wide tool is
+    seen (the wire curled or foreshortened at its end): its end nearest the track's
+    prediction is the tip, marked as such; not with tool_end_std_mm None, nor when that end
+    lies beyond tool_end_gate_mm of the prediction."""
+    from navigator.imaging.sources import Frame
+    from navigator.perception import Perception, PerceptionSettings
+
+    frames = iter([Frame(0.1, _line_frame(2, 0), {"index": 0}),
+                   Frame(0.2, _line_frame(10, 1), {"index": 1})])
+
+    class Feed:
+        def read(self, timeout_s=1.0):
+            return next(frames)
+
+    tube = straight_tube(60.0, 5.0, 400)
+    p = Perception(Feed(), load_carm(), Registration(np.eye(3), np.zeros(3)), tube,
+                   settings=PerceptionSettings(tool_end_std_mm=std_mm, tool_end_gate_mm=gate_mm))
+    first = p.observe(0.0)
+    assert first.found and first.meta["tip_from"] == "wire"
+    second = p.observe(0.15)
+    assert "only catheter visible" in second.meta["reason"]
+    if std_mm is None or gate_mm < 1.0:
+        assert not second.found and second.meta["tip_from"] is None
+    else:
+        assert second.found and second.meta["tip_from"] == "catheter_end"
+        assert np.linalg.norm(second.tip_px - [600, 500]) < 8.0

@@ -79,13 +79,32 @@ class TipFollowsInsertion:
         return L.Observation(self.clock.t, True, project(tip)[0], tip, self.i, self.clock.t)
 
 
-def make_loop(robot, observer, clock, plan=None, replan=None, **limits):
+def back_on_route(obs, catheter_gap_mm=None):
+    """A replan that brings `obs`'s tip back onto the route: 4 steps on from the start, the
+    catheter following 10 mm behind (its plan insertions catheter_gap_mm behind the wire's,
+    None: 0)."""
+    def replan(start_mm, direction):
+        obs.lateral = 0.0
+        plan = straight_plan(n=5)
+        plan["execution"] = {"follow_gap_mm": 10.0}
+        for n in plan["nodes"]:
+            n["point"][2] += start_mm[2]
+        for s in plan["steps"] if catheter_gap_mm is not None else ():
+            s["absolute"]["catheter_insertion_mm"] = max(
+                0.0, s["absolute"]["guidewire_insertion_mm"] - catheter_gap_mm)
+        return plan
+
+    return replan
+
+
+def make_loop(robot, observer, clock, plan=None, replan=None, in_wrong_branch=None, **limits):
     plan = plan or straight_plan()
     goal = np.asarray(plan["nodes"][-1]["point"], float)
     return L.NavigationLoop(
         robot, observer, plan, project, MM_PER_PX,
         at_goal=lambda tip_mm, tip_px: tip_mm is not None and np.linalg.norm(tip_mm - goal) < 0.5,
-        replan=replan, limits=L.LoopLimits(**limits), clock=clock)
+        replan=replan, limits=L.LoopLimits(**limits), clock=clock,
+        in_wrong_branch=in_wrong_branch)
 
 
 def test_perfect_execution_reaches_goal_without_corrections_and_no_motion_repeats():
@@ -211,6 +230,64 @@ def test_replan_inside_a_wrong_branch_pulls_back_into_the_route_and_plans_from_t
     assert abs(starts[0][0]) > 1.0 and abs(starts[1][0]) < 1e-9
     assert any("replan-back" in m[0] for m in robot.moves)
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
+
+
+def test_a_replan_failing_in_a_wrong_branch_pulls_the_tools_out_of_it_and_plans_again():
+    """Past z = 14 mm the tip turns 4 mm into a branch whose band reaches back to z = 6 mm:
+    no route starts inside it. Pulled back into the route's corridor (z = 10) the tip is
+    still in the band, so the loop pulls back until it is out and plans from there."""
+    clock, robot = Clock(), FakeRobot()
+    planned = []
+
+    class IntoBranch(TipFollowsInsertion):
+        def observe(self, after):
+            self.lateral = 4.0 if robot.insertion > 14.0 and not planned else 0.0
+            return super().observe(after)
+
+    starts, events = [], []
+    in_branch = lambda tip: not planned and tip[2] > 6.0 + 1e-9  # noqa: E731
+
+    def replan(start_mm, direction):
+        starts.append(start_mm.copy())
+        if in_branch(start_mm):
+            return None
+        planned.append(1)
+        plan = straight_plan(n=int(round((28.0 - start_mm[2]) / 2.0)) + 1, step_mm=2.0)
+        for n in plan["nodes"]:
+            n["point"][2] += start_mm[2]
+        return plan
+
+    loop = make_loop(robot, IntoBranch(robot, clock), clock, replan=replan,
+                     plan=straight_plan(n=8, step_mm=4.0), in_wrong_branch=in_branch,
+                     max_retries=0, retract_mm=2.0, retract_step_mm=2.0)
+    loop.sink = events.append
+    out = loop.run()
+    assert out.stop == L.GOAL and out.replans == 3
+    assert [round(float(s[2])) for s in starts[1:]] == [10, 6]
+    assert abs(starts[0][0]) > 1.0
+    checks = [e for e in events if e["type"] == "retract_check"]
+    assert [c["wrong_branch"] for c in checks] == [False, True, True, False]
+    assert len({m[0] for m in robot.moves}) == len(robot.moves)
+
+
+def test_a_new_plan_starts_with_the_wire_out_of_a_following_catheter():
+    """The catheter had been run up to the wire's tip (its launch) when the tip left the
+    route; the replanned steps first pull it back min_exposed_mm behind the tip (a wire
+    inside the catheter can be neither seen nor steered) and never behind that again."""
+    clock, robot = Clock(), RollRobot()
+    obs = TipFollowsInsertion(robot, clock, lateral_mm=4.0)
+    replan = back_on_route(obs)         # the catheter's plan insertions stay at 0
+    plan = straight_plan(n=6)
+    plan["execution"] = {"follow_gap_mm": 10.0}
+    for s in plan["steps"]:            # the catheter right at the wire's tip
+        s["absolute"]["catheter_insertion_mm"] = s["absolute"]["guidewire_insertion_mm"]
+    out = make_loop(robot, obs, clock, plan=plan, replan=replan, max_retries=0,
+                    min_exposed_mm=6.0).run()
+    assert out.replans == 1 and out.stop == L.GOAL
+    new = [m for i, m in robot.moves if i.startswith("plan1-")]
+    exposed = [m.guidewire_insertion_mm - m.catheter_insertion_mm for m in new]
+    assert new and min(exposed) >= 6.0 - 1e-9
+    assert all(m.catheter_insertion_mm >= new[0].catheter_insertion_mm - 1e-9 for m in new)
 
 
 def test_plan_exhausted_without_goal_holds():
@@ -522,18 +599,7 @@ def test_a_new_plan_starts_where_the_tools_are_without_doubling_roll_or_catheter
     catheter stays behind the wire."""
     clock, robot = Clock(), RollRobot()
     obs = TipFollowsInsertion(robot, clock, lateral_mm=4.0)
-
-    def replan(start_mm, direction):
-        obs.lateral = 0.0
-        plan = straight_plan(n=5)
-        plan["execution"] = {"follow_gap_mm": 10.0}
-        for n in plan["nodes"]:
-            n["point"][2] += start_mm[2]
-        for s in plan["steps"]:
-            s["absolute"]["catheter_insertion_mm"] = max(
-                0.0, s["absolute"]["guidewire_insertion_mm"] - 10.0)
-        return plan
-
+    replan = back_on_route(obs, catheter_gap_mm=10.0)
     plan = straight_plan(n=6)
     plan["execution"] = {"follow_gap_mm": 10.0}
     out = make_loop(robot, obs, clock, plan=plan, replan=replan, max_retries=1).run()

@@ -158,3 +158,24 @@ def test_root_direction_follows_the_wall_for_a_glancing_contact_and_is_free_for_
     steep = np.array([0.3, 0, 1.0])             # 73 deg onto the wall, steeper than tau
     assert np.all(root_direction(steep, n, tau_bend_deg=60) == 0)
     assert np.linalg.norm(root_direction(steep, n, tau_bend_deg=80)) == pytest.approx(1.0)
+
+
+def test_a_start_axis_meeting_a_wrong_branch_is_tilted_to_a_clear_contact(phantoms):
+    """Replanning from a tip in the arch whose axis points into the LSA's ostium (an avoid
+    region for the RCCA): the start takes the least tilted axis whose contact is clear, so
+    a route is found from there instead of none."""
+    from navigator.planning.start import tilted_clear_of
+
+    an = phantoms["classic"]
+    ctx = context(an)
+    S = ctx.S
+    _goal, avoid = ctx.masks_for(an, "RCCA", None)
+    lsa = an.landmarks["LSA"][0]
+    p = lsa + np.array([0.0, -5.0, -25.0])
+    d = (lsa - p) / np.linalg.norm(lsa - p)
+    assert avoid[start_node(S, p, d)[1]]                        # straight on: the LSA
+    tilted = tilted_clear_of(S, p, d, avoid, 45.0)
+    assert 0.0 < np.degrees(np.arccos(np.clip(tilted @ d, -1, 1))) <= 45.0
+    pl = plan(an, "RCCA", p, d, PlannerParams(seed=0, max_iterations=20000))
+    assert pl.success and not avoid[pl.nodes[0].face]
+    assert np.allclose(pl.start_direction, tilted)

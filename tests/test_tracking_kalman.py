@@ -100,3 +100,19 @@ def test_a_jump_across_a_commanded_motion_is_accepted_after_a_maneuver():
     assert np.linalg.norm(moved.velocity) < 200.0  # not extrapolated as a 450 px/s motion
     nxt = tr.update(11 / 15, np.array([130.5, 100.0]))
     assert nxt.accepted and np.linalg.norm(nxt.position - [130.3, 100.0]) < 1.5
+
+
+def test_a_detection_of_larger_stated_noise_moves_the_track_less_and_passes_a_wider_gate():
+    def after(z, std):
+        tr = TipTracker(dim=2, meas_std=1.0, accel_std=1.0)
+        tr.update(0.0, np.zeros(2))
+        return tr, tr.update(0.1, z, std)
+
+    _tr, sure = after(np.array([3.0, 0.0]), None)
+    tr, vague = after(np.array([3.0, 0.0]), 20.0)
+    assert sure.accepted and vague.accepted
+    assert 0.0 < vague.position[0] < 0.5 * sure.position[0]
+    assert np.allclose(tr._kf.R, np.eye(2))              # the stated noise was for that call only
+    _tr, far = after(np.array([30.0, 0.0]), None)
+    _tr, far_vague = after(np.array([30.0, 0.0]), 20.0)
+    assert not far.accepted and far_vague.accepted

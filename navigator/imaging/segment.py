@@ -71,6 +71,7 @@ class SegmentParams:
 
 
 AT_BORDER = "tip at the image border"  # not found: the wire runs into the image's edge
+CATHETER_ONLY = "only catheter visible"  # the reasons for a tool seen without its wire
 
 
 @dataclass(frozen=True)
@@ -866,7 +867,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         c1 = False
     if c0 and c1:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
-                             path, float("nan"), score, "only catheter visible (both ends are catheter)", timings)
+                             path, float("nan"), score, f"{CATHETER_ONLY} (both ends are catheter)", timings)
     if c0 or c1:
         # the catheter tip: where the samples turn from catheter-like to wire-like
         cf = (is_cath if c0 else is_cath[::-1]).astype(np.float64)
@@ -882,14 +883,14 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
                                         max(3, int(p.min_wire_mm / (1.5 * mm_per_px))))
         if k_split < n and float(cf[k_split:].mean()) > p.wire_cath_fraction:
             return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
-                                 path, float("nan"), score, "only catheter visible (no clean wire beyond it)",
+                                 path, float("nan"), score, f"{CATHETER_ONLY} (no clean wire beyond it)",
                                  timings)
         flip = c1                                 # the catheter end is the base
         k0 = k_split
         has_cath = True
     elif float(np.median(width)) * mm_per_px > p.wire_max_fwhm_mm:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
-                             path, float("nan"), score, "only catheter visible (catheter-wide everywhere)", timings)
+                             path, float("nan"), score, f"{CATHETER_ONLY} (catheter-wide everywhere)", timings)
     else:                                         # no catheter seen: all wire
         has_cath, k0 = False, 0
         flip = _base_is_last(path, w, h, prior_tip_px, 15.0 / mm_per_px)
@@ -901,7 +902,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     wire_len_mm = float(np.linalg.norm(np.diff(wire, axis=0), axis=1).sum()) * mm_per_px if len(wire) > 1 else 0.0
     if len(wire) < 3 or wire_len_mm < p.min_wire_mm:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), cath_tip, tool,
-                             float("nan"), score, "only catheter visible (wire not beyond its tip)", timings)
+                             float("nan"), score, f"{CATHETER_ONLY} (wire not beyond its tip)", timings)
     wire_width = float(np.median(width_s[k0:]))
     tip, tdir, contrast = _refine_tip(grey, wire, wire_width)
     if not np.isfinite(tip).all():

@@ -21,6 +21,8 @@ from navigator.errors import InputError
 from navigator.planning import primitives as P
 from navigator.planning.plan import Plan, PlanNode, PRIMITIVES
 
+START_TILT_MAX_DEG = 45.0  # replanning: how far a start axis meeting an avoid region may be tilted
+
 
 @dataclass(frozen=True)
 class PlannerParams:
@@ -230,7 +232,9 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
     start_point / start_direction (mm / unit): the wire tip and its axis; the start node is
     the first wall contact along that axis; a tip in the lumen within `snap_mm` of the wall
     (or outside it within 3 mm) is already in contact and snaps to the closest wall point
-    (replanning from an observed tip).
+    (replanning from an observed tip). A given start whose contact lies in an avoid region
+    (the axis meets a wrong branch's ostium) takes the least tilted axis, up to
+    START_TILT_MAX_DEG, whose contact is clear (the pre-bent tip can be turned there).
     None: the anatomy's 'start' landmark, else the descending aorta landmark, along the
     vessel axis towards the arch (`start.default_start`). Deterministic for params.seed. `catheter` only labels the
     plan (theta comes from params). Returns a Plan; success False with `reason` when no
@@ -238,7 +242,7 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
     """
     from navigator.kinematics import plan_steps
     from navigator.planning import rrt
-    from navigator.planning.start import default_start, start_node
+    from navigator.planning.start import default_start, start_node, tilted_clear_of
 
     params = params.validate()
     tgt = _target_name(target)
@@ -257,6 +261,13 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
             sd = np.asarray(start_direction, dtype=np.float64)
     sd = sd / np.linalg.norm(sd)
     q0, f0, n0 = start_node(S, sp, sd, backend=backend, snap_mm=snap_mm)
+    if avoid[f0] and start_point is not None:
+        # a tip in the aorta whose axis meets a wrong branch's wall: its pre-bent tip can be
+        # turned to meet the wall elsewhere, so start from the least tilted clear contact
+        sd2 = tilted_clear_of(S, sp, sd, avoid, START_TILT_MAX_DEG, backend)
+        q2, f2, n2 = start_node(S, sp, sd2, backend=backend, snap_mm=0.0)
+        if not avoid[f2]:
+            sd, q0, f0, n0 = sd2, q2, f2, n2
     v0 = root_direction(sd, n0, params.tau_bend_deg)
     p_key = asdict(replace(params, max_iterations=0, seed=0))
     key = (id(anatomy), tgt, tuple(np.round(q0, 9)), tuple(np.round(sd, 9)),

@@ -121,21 +121,30 @@ def default_start(anatomy, S=None) -> tuple[np.ndarray, np.ndarray]:
     axis = access_axis(anatomy, p, r)
     if S is None:
         return p, axis
-    geo = _geometry("fast")
-    in_branch = branch_face_mask(anatomy)
+    return p, tilted_clear_of(S, p, axis, branch_face_mask(anatomy))
+
+
+def tilted_clear_of(S, point, axis, bad_faces: np.ndarray, max_tilt_deg: float = 20.0,
+                    backend: str = "fast") -> np.ndarray:
+    """The wire axis (unit) tilted by the least of 2.5, 5, ... max_tilt_deg degrees (12
+    directions each) whose first wall contact from `point` (mm) is not a `bad_faces` (F,)
+    bool face; `axis` itself when its contact is clear or no tilt clears it."""
+    geo = _geometry(backend)
+    p = np.asarray(point, dtype=np.float64)
+    axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
     f = geo.ray_first_hit(S, p, axis, math.inf, -1)[1]
-    if f >= 0 and not in_branch[f]:
-        return p, axis
+    if f >= 0 and not bad_faces[f]:
+        return axis
     e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(axis, e1)
-    for tilt in np.radians(np.arange(2.5, 20.1, 2.5)):
+    for tilt in np.radians(np.arange(2.5, max_tilt_deg + 0.1, 2.5)):
         for ph in np.radians(np.arange(0, 360, 30)):
             d = math.cos(tilt) * axis + math.sin(tilt) * (math.cos(ph) * e1 + math.sin(ph) * e2)
             f = geo.ray_first_hit(S, p, d, math.inf, -1)[1]
-            if f >= 0 and not in_branch[f]:
-                return p, d
-    return p, axis
+            if f >= 0 and not bad_faces[f]:
+                return d
+    return axis
 
 
 def branch_face_mask(anatomy) -> np.ndarray:
