@@ -22,6 +22,9 @@ OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm
                        tip_lost_s=math.inf, no_frame_s=math.inf, max_blind_steps=10**9)
 
 
+REPLAN_BUDGET_S = 0.030  # the planner's share of the 50 ms replanning budget
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Everything one run needs (mm, degrees, s)."""
@@ -42,6 +45,9 @@ class RunConfig:
     rotation: str = "steered"              # "steered" (navigator.steering) | "paper" (eq. wire_rotation)
     limits: LoopLimits = LoopLimits()
     replan_iterations: int = 20_000
+    replan_budget_s: float | None = REPLAN_BUDGET_S  # wall-time deadline of a replan; None:
+                                           # replan_iterations alone bound it, so twin runs
+                                           # repeat exactly whatever the machine's load
     image_every: int = 2                   # rerun: log every k-th frame image
     # The C-arm view (LAO+/RAO-, cranial+/caudal-, deg). None: calibration/carm.toml's
     # (the live C-arm's). The twin's default is LAO 45, the clinical arch view: in A/P the
@@ -289,7 +295,6 @@ MAX_EXCURSION_MM = 1.0
 PLAN_ATTEMPTS = 4
 REPLAN_ATTEMPTS = 2
 LATENCY_BUDGET_MS = 50.0  # frame arrival to command out (issue: per-frame latency budget)
-REPLAN_BUDGET_S = 0.030  # the planner's share of the 50 ms replanning budget
 PLAN_CHUNK = 1000        # iterations grown between two looks at the deadline
 
 
@@ -669,10 +674,10 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
 
         def replan(start_mm, direction):
             try:
-                # two seeds at most, within REPLAN_BUDGET_S: the replan budget is 50 ms
+                # two seeds at most, within replan_budget_s: the replan budget is 50 ms
                 p = make_plan(anatomy, cfg.target, cfg.seed + 1, inside_point(anatomy, start_mm),
                               direction, cfg.replan_iterations, attempts=REPLAN_ATTEMPTS,
-                              budget_s=REPLAN_BUDGET_S, accept=in_view)
+                              budget_s=cfg.replan_budget_s, accept=in_view)
             except InputError:
                 return None
             if not p.success:

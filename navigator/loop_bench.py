@@ -23,6 +23,13 @@ def registration_error_mm(seed: int) -> float:
     return float(np.random.default_rng(10_000 + seed).uniform(1.0, 2.0))
 
 
+# Replans in the benchmark are bounded by iterations, not by the wall-time deadline, so the
+# runs repeat exactly (the twin runs on a simulated clock) and two versions can be compared
+# run by run. Two seeds of this many iterations took 19 ms median, 40 ms p90 on the 2-core
+# machine (two runs at a time); each replan's wall time is still reported.
+REPEATABLE_REPLAN_ITERATIONS = 6000
+
+
 def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
             max_steps: int | None = None) -> dict:
     """One twin run with a recording under `out`; its summary plus the paper's tracking error."""
@@ -38,7 +45,8 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     limits = LoopLimits() if max_steps is None else replace(LoopLimits(), max_steps=max_steps)
     cfg = RunConfig(anatomy=anatomy, target=target, seed=seed, record=rec, closed_loop=closed,
                     rotation=rotation, registration_error_mm=registration_error_mm(seed),
-                    limits=limits, image_every=10)
+                    limits=limits, image_every=10, replan_budget_s=None,
+                    replan_iterations=REPEATABLE_REPLAN_ITERATIONS)
     row = {"anatomy": anatomy, "target": target.upper(), "seed": seed, "mode": mode}
     try:
         res = run_navigation(cfg)

@@ -88,8 +88,16 @@ def test_goal_checker_accepts_the_goal_ball_and_rejects_the_arch(classic):
 def test_bench_loop_smoke_runs_one_closed_run_and_reports_stage_latency(tmp_path):
     from navigator.loop_bench import _agg, one_run
 
+    import json
+
+    from navigator.loop_bench import REPEATABLE_REPLAN_ITERATIONS
+
     row = one_run("classic", "rcca", 0, "closed", str(tmp_path), max_steps=6)
     assert row.get("stop") and "error" not in row
+    cfg = json.loads((tmp_path / "classic-rcca-s0-closed" / "session.json").read_text())[
+        "configuration"]      # replans bounded by iterations only: the runs repeat exactly
+    assert cfg["replan_budget_s"] is None
+    assert cfg["replan_iterations"] == REPEATABLE_REPLAN_ITERATIONS
     assert row["stage_ms"]["segment_ms"] > 0 and row["commands"] >= 1
     assert 0 <= row["latency_over_budget"] <= row["commands"]
     agg = _agg([row])
