@@ -61,7 +61,9 @@ class LoopLimits:
     correct_mm: float = 2.0        # along-path lag above this: corrected by insertion
     skip_mm: float = 4.0           # tip this far ahead: the steps resume from its node
     replan_mm: float = 3.0         # above: replan from the observed tip
-    max_deviation_mm: float = 20.0  # this far outside the route's corridor: hold (lost)
+    max_deviation_mm: float = 35.0  # this far outside the route's corridor: hold (lost);
+                                    # closer, retract and rotate (20 mm held 2 of 36 bench
+                                    # runs that a retry from 21-25 mm off brought to the goal)
     goal_mm: float | None = None   # tip within this of the goal point is the goal (None: plan's)
     tip_lost_s: float = 1.5        # tip not seen this long: hold
     no_frame_s: float = 2.0        # no frame this long: hold
