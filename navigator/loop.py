@@ -783,7 +783,8 @@ class NavigationLoop:
             self._emit("retract_check", frame_index=obs.frame_index,
                        tip_px=list(map(float, obs.tip_px)), excess_mm=excess,
                        corridor_mm=tol, extra_mm=extra, wrong_branch=wrong)
-            if (excess <= 0 and not wrong) or back["guidewire_insertion_mm"] <= lim.min_insertion_mm:
+            at_start = back["guidewire_insertion_mm"] <= lim.min_insertion_mm
+            if (excess <= 0 and not wrong) or at_start:
                 break
             nxt = dict(back)
             for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):
