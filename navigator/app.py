@@ -173,35 +173,34 @@ def goal_checker(anatomy, target: str, registration, carm, margin_mm: float = GO
     return at_goal
 
 
+def in_detector(carm, px, margin_px: float) -> np.ndarray:
+    """(N,) bool (or a bool for one (2,) pixel): inside the detector, `margin_px` from its edge."""
+    w, h = carm.detector_px
+    p = np.asarray(px, float)
+    return ((p[..., 0] >= margin_px) & (p[..., 0] < w - margin_px)
+            & (p[..., 1] >= margin_px) & (p[..., 1] < h - margin_px))
+
+
 def route_in_view(carm, registration, points, margin_px: float = 10.0) -> bool:
     """Every route point (N,3) mm projects inside the detector, `margin_px` from its edge."""
     px = registration.project(carm, np.asarray(points, float).reshape(-1, 3))
-    w, h = carm.detector_px
-    return bool(np.all((px[:, 0] >= margin_px) & (px[:, 0] < w - margin_px)
-                       & (px[:, 1] >= margin_px) & (px[:, 1] < h - margin_px)))
+    return bool(np.all(in_detector(carm, px, margin_px)))
 
 
-def observability(carm, min_exposed_mm: float = 8.0, margin_px: float = 10.0):
+def observability(carm, min_exposed_mm: float = LoopLimits.min_exposed_mm,
+                  margin_px: float = 10.0):
     """observable(expected_px, axes): the node projects into the detector and the wire
     sticks out of the catheter by at least `min_exposed_mm` (else it cannot be segmented)."""
-    w, h = carm.detector_px
-
     def observable(px, axes) -> bool:
-        inside = margin_px <= px[0] < w - margin_px and margin_px <= px[1] < h - margin_px
         exposed = axes["guidewire_insertion_mm"] - axes["catheter_insertion_mm"]
-        return bool(inside and exposed >= min_exposed_mm)
+        return bool(in_detector(carm, px, margin_px) and exposed >= min_exposed_mm)
 
     return observable
 
 
 def near_edge(carm, margin_px: float = 40.0):
     """near(px): the pixel lies within `margin_px` of the detector's edge (or outside it)."""
-    w, h = carm.detector_px
-
-    def near(px) -> bool:
-        return not (margin_px <= px[0] < w - margin_px and margin_px <= px[1] < h - margin_px)
-
-    return near
+    return lambda px: not bool(in_detector(carm, px, margin_px))
 
 
 def node_radii(anatomy, points: np.ndarray) -> np.ndarray:
@@ -231,31 +230,32 @@ def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
     return bool(np.linalg.norm(np.asarray(tip_mm, float) - c) <= radius)
 
 
-def true_in_goal_faces(anatomy, target: str, tip_mm: np.ndarray) -> bool:
-    """Ground truth as the planner sees it: the tip's nearest wall face is a goal face."""
+def nearest_face_in(anatomy, target: str, region: str):
+    """in_region(point (3,) mm) -> bool: the point's nearest wall face lies in the planner's
+    `region` ("goal" or "avoid") for `target`."""
     from navigator.geometry import closest_points
     from navigator.planning.planner import context
 
     ctx = context(anatomy)
-    goal, _avoid = ctx.masks_for(anatomy, target.upper(), None)
-    _q, face, _d = closest_points(ctx.S, np.asarray(tip_mm, float)[None])
-    return bool(goal[int(np.asarray(face)[0])])
+    goal, avoid = ctx.masks_for(anatomy, target.upper(), None)
+    mask = {"goal": goal, "avoid": avoid}[region]
+
+    def in_region(p) -> bool:
+        _q, face, _d = closest_points(ctx.S, np.asarray(p, float).reshape(1, 3))
+        return bool(mask[int(np.asarray(face)[0])])
+
+    return in_region
+
+
+def true_in_goal_faces(anatomy, target: str, tip_mm: np.ndarray) -> bool:
+    """Ground truth as the planner sees it: the tip's nearest wall face is a goal face."""
+    return nearest_face_in(anatomy, target, "goal")(tip_mm)
 
 
 def wrong_branch_checker(anatomy, target: str):
     """in_wrong_branch(tip_mm (3,)) -> bool: the tip's nearest wall face lies in an avoid
     region (a branch not on the way to `target`, its ostium included): no route starts there."""
-    from navigator.geometry import closest_points
-    from navigator.planning.planner import context
-
-    ctx = context(anatomy)
-    _goal, avoid = ctx.masks_for(anatomy, target.upper(), None)
-
-    def in_wrong_branch(tip_mm) -> bool:
-        _q, face, _d = closest_points(ctx.S, np.asarray(tip_mm, float).reshape(1, 3))
-        return bool(avoid[int(np.asarray(face)[0])])
-
-    return in_wrong_branch
+    return nearest_face_in(anatomy, target, "avoid")
 
 
 def inside_point(anatomy, p: np.ndarray, depth_mm: float = 1.0) -> np.ndarray:

@@ -106,6 +106,8 @@ def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
               out: Path | None, modes=("closed", "open-paper"),
               max_steps: int | None = None) -> dict:
     """Every (anatomy, target, seed, mode); rows and per-mode aggregates."""
+    from navigator.app import LATENCY_BUDGET_MS
+
     tmp = None
     if out is None:
         tmp = tempfile.TemporaryDirectory(prefix="navigator-bench-loop-")
@@ -125,7 +127,8 @@ def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
         if tmp is not None:
             tmp.cleanup()
     return {"rows": rows, "modes": {m: _agg([r for r in rows if r["mode"] == m]) for m in modes},
-            "aim": {"success_rate": 1.0, "tracking_error_mm_max": 0.64, "latency_ms_max": 50.0,
+            "aim": {"success_rate": 1.0, "tracking_error_mm_max": 0.64,
+                    "latency_ms_max": LATENCY_BUDGET_MS,
                     "replan_ms_max": 50.0},
             "recordings": None if tmp is not None else str(out), "machine": probe}
 
