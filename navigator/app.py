@@ -388,17 +388,16 @@ def execution_plan(plan, rotation: str, zero_bend_direction, anatomy=None) -> di
     corridor, the steering's path)."""
     from navigator.steering import steered_plan
 
-    d = plan if isinstance(plan, dict) else plan.to_dict()
-    if anatomy is not None:
-        import copy
+    import copy
 
-        d = copy.deepcopy(d)
+    d = copy.deepcopy(plan) if isinstance(plan, dict) else plan.to_dict()  # ours to change
+    if anatomy is not None:
         centres, radii = lumen_centres(anatomy, node_points(d))
         for node, c, r in zip(d["nodes"], centres, radii):
             node["centre"] = [float(x) for x in c]
             node["radius_mm"] = float(r)
     if rotation == "steered":
-        d = steered_plan(d, zero_bend_direction)
+        d = steered_plan(d, zero_bend_direction, copy=False)
     elif rotation != "paper":
         raise InputError(f"rotation {rotation!r}: use 'steered' or 'paper'")
     if anatomy is not None and d.get("target"):
@@ -693,7 +692,8 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                             clock() - sinks.t0, plan_id)
             return new
 
-        limits = cfg.limits if cfg.closed_loop else OPEN_LOOP
+        limits = cfg.limits if cfg.closed_loop else replace(OPEN_LOOP,
+                                                             max_steps=cfg.limits.max_steps)
         collector = IdleGC()
         loop = NavigationLoop(robot, perception, exec_plan,
                               project=lambda P: registration.project(carm, P),

@@ -22,7 +22,8 @@ it, turned by the next RETRY_ROLLS_DEG offset (nearest first), and advanced step
 after max_retries the loop replans from the observed tip (from back in the route when no
 route leaves from the tip; when none does there either, the roll search starts over from a
 turned base, up to max_replans). From the fifth retry on, the following catheter comes
-CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the wire fed
+CATHETER_LEAD_MM closer behind the wire, until a step cannot see the tip because of it
+(the wire less than min_exposed_mm out: the lead is given back). A tip that does not advance with the wire fed
 (stall_mm) is retried the same way, its useless insertion taken back; at most
 max_blind_steps steps in a row run without seeing the tip. Every target is clamped to the
 start configuration before it is sent, split into moves of bounded size, and never sent
@@ -91,7 +92,8 @@ class LoopLimits:
     stall_mm: float = 25.0         # wire fed beyond what the tip advanced along the route
                                    # since it was last on schedule: the tip stalls (its hook
                                    # caught, the wire buckling behind it): retract and rotate
-                                   # instead of pushing on; hold once the retries are spent
+                                   # instead of pushing on; replan once the retries are
+                                   # spent, hold once the replans are too
     max_steps: int = 400           # commands sent, corrections included
     min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
                                    # the robot's travel starts there and it refuses below)
@@ -376,9 +378,13 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         stall = (f"tip stalls: {state.feed_mm:.1f} mm of wire fed, the tip advanced "
                  f"{arc_mm - state.window_arc_mm:.1f} mm")
         if state.retries >= limits.max_retries:  # never push a caught wire on and on
-            return Decision("hold", k, f"{stall} after {state.retries} retries: the wire does "
-                            "not advance (caught or buckling)", dev, short, stop=DEVIATION,
-                            lag_mm=short)
+            why = (f"{stall} after {state.retries} retries: the wire does not advance "
+                   "(caught or buckling)")
+            if state.replans < limits.max_replans:
+                return Decision("replan", k, f"{why}; replan from the observed tip", dev, short,
+                                lag_mm=short)
+            return Decision("hold", k, f"{why}, {state.replans} replans done", dev, short,
+                            stop=DEVIATION, lag_mm=short)
         return Decision("retry", k, f"{stall}: retract and rotate (attempt {state.retries + 1}"
                         f" of {limits.max_retries})", dev, short, lag_mm=short, stall_mm=buckled)
     # a tip ahead is never pulled back (that loses the gained route): when it has passed
@@ -603,6 +609,7 @@ class NavigationLoop:
                 st.lost_at_edge = 1
             if not expect and not obs.found and obs.event == "":
                 st.blind_steps += 1
+                self._expose(axes)
                 dec = decide_blind(k, st.blind_steps, lim)
                 self.decisions.append(dec.to_dict())
                 self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
@@ -661,6 +668,8 @@ class NavigationLoop:
                 st.step_corrections += 1
                 st.insertion_offset_mm += dec.shortfall_mm
             elif dec.kind == "replan":
+                if self.replan_fn is None:
+                    return DEVIATION, f"{dec.reason}: no planner to replan with"
                 if not self._replan(obs, axes):
                     self.fresh_arrival = None
                     if st.replans >= lim.max_replans:
@@ -691,6 +700,17 @@ class NavigationLoop:
             lag = dec.lag_mm if np.isfinite(dec.lag_mm) else dec.shortfall_mm  # as decided
             st.window_arc_mm = tip_arc_mm(self.points_px, k, lag, self.mm_per_px)
             st.feed_mm = 0.0
+
+    def _expose(self, axes: dict) -> None:
+        """A step sent blind with the wire less than min_exposed_mm out of the catheter
+        because of the retries' catheter lead (without it, enough would be out): the
+        following steps keep the catheter where the plan has it (the tip must be seen to
+        be steered)."""
+        st = self.state
+        exposed = axes["guidewire_insertion_mm"] - axes["catheter_insertion_mm"]
+        if exposed < self.limits.min_exposed_mm <= exposed + st.catheter_lead_mm:
+            st.catheter_lead_mm = 0.0
+            self._emit("expose", exposed_mm=exposed, min_exposed_mm=self.limits.min_exposed_mm)
 
     def _look(self, axes: dict) -> None:
         """The tip is hidden (a hook pointing along the beam looks like the catheter's end):

@@ -104,8 +104,9 @@ def _stage(rows: list[dict], key: str) -> float | None:
 
 def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
               out: Path | None, modes=("closed", "open-paper"),
-              max_steps: int | None = None) -> dict:
-    """Every (anatomy, target, seed, mode); rows and per-mode aggregates."""
+              max_steps: int | None = None, first_seed: int = 0) -> dict:
+    """Every (anatomy, target, seed, mode), seeds first_seed .. first_seed + seeds - 1;
+    rows and per-mode aggregates."""
     from navigator.app import LATENCY_BUDGET_MS
 
     tmp = None
@@ -114,7 +115,7 @@ def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
         out = Path(tmp.name)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = [(a, t, s, m) for a in anatomies for t in targets for s in range(seeds) for m in modes]
+    tasks = [(a, t, s, m) for a in anatomies for t in targets for s in range(first_seed, first_seed + seeds) for m in modes]
     probe = stall_probe()
     try:
         if jobs > 1 and len(tasks) > 1:

@@ -123,18 +123,23 @@ def replay_cmd(
 
 def bench_loop_cmd(
     seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
+    first_seed: int = typer.Option(0, "--first-seed", min=0,
+                                   help="The first seed (held-out seeds: 6 and on)."),
     anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies"),
     targets: str = typer.Option("lcca,rcca", "--targets"),
     jobs: int = typer.Option(2, "--jobs"),
     out: Optional[Path] = typer.Option(None, "--out", help="Keep the recordings here."),
     as_json: bool = typer.Option(False, "--json"),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
+                                            help="Stop each run after this many commands."),
 ) -> None:
     """Closed loop vs open loop (the paper's way) on the digital twin with realistic losses
     and a 1-2 mm registration error: success, time, tracking error, corrections, latency."""
     from navigator.loop_bench import print_table, run_bench
 
     res = run_bench(seeds, [a for a in anatomies.split(",") if a],
-                    [t for t in targets.split(",") if t], jobs, out)
+                    [t for t in targets.split(",") if t], jobs, out, max_steps=max_steps,
+                    first_seed=first_seed)
     if as_json:
         typer.echo(json.dumps(res))
     else:

@@ -112,7 +112,7 @@ ROLL_POLICIES = ("hold", "model")
 
 def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
                  follow_gap_mm: float | None = 15.0, roll_policy: str = "hold",
-                 min_exposed_mm: float = 10.0) -> dict:
+                 min_exposed_mm: float = 10.0, copy: bool = True) -> dict:
     """A copy of the plan (dict) with the catheter following the wire `follow_gap_mm` behind
     (None: the plan's catheter insertions), never closer than `min_exposed_mm` to the wire
     tip, and both tools' rolls set by `roll_policy`:
@@ -124,11 +124,12 @@ def steered_plan(plan, zero_bend_direction, lookahead_mm: float = 15.0,
       steps on the arch, and each swing of the stiff angled catheter throws the wire into
       another branch).
     - "model": the Bishop-frame roll that bends the tips towards the path's next turn
-      (`steering_rolls_deg`), kept for comparison."""
+      (`steering_rolls_deg`), kept for comparison.
+
+    copy False: a dict plan is changed in place (the caller's own copy)."""
     if roll_policy not in ROLL_POLICIES:
         raise ValueError(f"roll_policy {roll_policy!r}: use one of {ROLL_POLICIES}")
-    d = plan if isinstance(plan, dict) else plan.to_dict()
-    d = deepcopy(d)
+    d = plan.to_dict() if not isinstance(plan, dict) else deepcopy(plan) if copy else plan
     pts = node_centres(d)  # the lumen centres when the plan carries them: smoother than the
     # contacts, which zigzag over the wall triangles
     start = np.asarray(d.get("start_point") or pts[0], float)

@@ -69,6 +69,12 @@ def test_execution_plan_carries_lumen_centres_and_reaches_on_to_the_target(class
                >= 10.0 - 1e-9 for s in d["steps"] if s["absolute"]["catheter_insertion_mm"] > 0)
     # steered "hold" policy: the rolls are not turned by the plan
     assert {s["absolute"]["guidewire_rotation_deg"] for s in d["steps"]} == {0.0}
+    # made from one copy of the plan, leaving the plan (and a dict given) as they were
+    assert [s["absolute"] for s in p.steps] == [s["absolute"] for s in p.to_dict()["steps"]]
+    assert any(s["absolute"]["guidewire_rotation_deg"] != 0.0 for s in p.steps)
+    given = p.to_dict()
+    A.execution_plan(given, "steered", [0, -1.0, 0], classic)
+    assert given == p.to_dict()
 
 
 def test_goal_checker_accepts_the_goal_ball_and_rejects_the_arch(classic):
@@ -103,6 +109,23 @@ def test_bench_loop_smoke_runs_one_closed_run_and_reports_stage_latency(tmp_path
     agg = _agg([row])
     assert agg["runs"] == 1 and agg["segment_ms_median"] is not None
     assert agg["commands_over_latency_budget"] == row["latency_over_budget"]
+
+
+def test_bench_loop_command_runs_the_seeds_asked_for_in_both_modes():
+    import json
+
+    from typer.testing import CliRunner
+
+    from navigator.cli import build_app
+
+    res = CliRunner().invoke(build_app(), ["bench", "loop", "--seeds", "1", "--first-seed", "7",
+                                   "--anatomies", "classic", "--targets", "lcca",
+                                   "--jobs", "1", "--max-steps", "2", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output)
+    assert [(r["seed"], r["mode"]) for r in out["rows"]] == [(7, "closed"), (7, "open-paper")]
+    assert all(r["commands"] <= 2 and r["stop"] for r in out["rows"])
+    assert out["modes"]["closed"]["runs"] == 1 and out["machine"]["probe_s"] > 0
 
 
 def test_perception_marks_the_first_frame_after_each_motion_and_replay_reads_the_mark():
@@ -232,13 +255,18 @@ def _line_frame(width_px: int, seed: int) -> np.ndarray:
     return np.clip(cv2.GaussianBlur(a, (0, 0), 1.0) + noise, 0, 255).astype(np.uint8)
 
 
-@pytest.mark.parametrize("std_mm, gate_mm", [(4.0, 12.0), (None, 12.0), (4.0, 0.05)])
+@pytest.mark.parametrize("std_mm, gate_mm, motion_std_px, moved, seen", [
+    (4.0, 12.0, 60.0, True, True), (None, 12.0, 60.0, True, False),
+    (4.0, 0.05, 60.0, False, False),   # beyond the gate, no motion between the frames
+    (4.0, 0.05, 60.0, True, True),     # ... within it once the motion's jump is allowed for
+    (4.0, 0.05, 0.5, True, False)])
 def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_track(
-        std_mm, gate_mm):
+        std_mm, gate_mm, motion_std_px, moved, seen):
     """A thin wire ending at (600, 500) starts the track; then only a catheter-wide tool is
     seen (the wire curled or foreshortened at its end): its end nearest the track's
     prediction is the tip, marked as such; not with tool_end_std_mm None, nor when that end
-    lies beyond tool_end_gate_mm of the prediction."""
+    lies beyond tool_end_gate_mm of the prediction (combined with motion_std_px in the
+    first frame after a motion)."""
     from navigator.imaging.sources import Frame
     from navigator.perception import Perception, PerceptionSettings
 
@@ -251,12 +279,13 @@ def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_
 
     tube = straight_tube(60.0, 5.0, 400)
     p = Perception(Feed(), load_carm(), Registration(np.eye(3), np.zeros(3)), tube,
-                   settings=PerceptionSettings(tool_end_std_mm=std_mm, tool_end_gate_mm=gate_mm))
+                   settings=PerceptionSettings(tool_end_std_mm=std_mm, tool_end_gate_mm=gate_mm,
+                                               motion_std_px=motion_std_px))
     first = p.observe(0.0)
     assert first.found and first.meta["tip_from"] == "wire"
-    second = p.observe(0.15)
+    second = p.observe(0.15 if moved else 0.0)
     assert "only catheter visible" in second.meta["reason"]
-    if std_mm is None or gate_mm < 1.0:
+    if not seen:
         assert not second.found and second.meta["tip_from"] is None
     else:
         assert second.found and second.meta["tip_from"] == "catheter_end"

@@ -97,14 +97,15 @@ def back_on_route(obs, catheter_gap_mm=None):
     return replan
 
 
-def make_loop(robot, observer, clock, plan=None, replan=None, in_wrong_branch=None, **limits):
+def make_loop(robot, observer, clock, plan=None, replan=None, in_wrong_branch=None,
+              observable=None, sink=None, **limits):
     plan = plan or straight_plan()
     goal = np.asarray(plan["nodes"][-1]["point"], float)
     return L.NavigationLoop(
         robot, observer, plan, project, MM_PER_PX,
         at_goal=lambda tip_mm, tip_px: tip_mm is not None and np.linalg.norm(tip_mm - goal) < 0.5,
         replan=replan, limits=L.LoopLimits(**limits), clock=clock,
-        in_wrong_branch=in_wrong_branch)
+        in_wrong_branch=in_wrong_branch, observable=observable, sink=sink)
 
 
 def test_perfect_execution_reaches_goal_without_corrections_and_no_motion_repeats():
@@ -526,14 +527,42 @@ def test_a_stalled_tip_is_retracted_and_rotated_and_its_useless_insertion_taken_
 
 
 def test_a_tip_that_never_advances_holds_once_the_retries_are_spent():
+    """Without a planner to replan with, a stall after the retries holds."""
     clock, robot = Clock(), RollRobot()
     out = make_loop(robot, CaughtTip(robot, clock), clock, correct_mm=0.5, max_retries=3,
                     stall_mm=3.0).run()
     assert out.stop == L.DEVIATION and "does not advance" in out.reason
-    assert robot.held
+    assert "no planner" in out.reason and robot.held
     assert [d["kind"] for d in out.decisions].count("retry") == 3
     # each retry took its stalled pushes back: the insertion never ran away
     assert max(m[1].guidewire_insertion_mm for m in robot.moves) < 16.0 + 15.0
+
+
+def test_a_stall_after_the_retries_replans_and_holds_once_the_replans_are_spent():
+    """A tip still caught after max_retries is replanned from (the retries count starts
+    again); one that the replan frees runs the new plan to its end (the test goal at z = 16
+    lies behind it), one that stays caught holds after max_replans."""
+    for frees in (True, False):
+        clock, robot = Clock(), RollRobot()
+        tip = CaughtTip(robot, clock)
+        to_route = back_on_route(tip)
+
+        def replan(start_mm, direction):
+            if frees:
+                tip.stop_mm = 1e9
+            return to_route(start_mm, direction)
+
+        out = make_loop(robot, tip, clock, replan=replan, correct_mm=0.5, max_retries=2,
+                        max_replans=2, stall_mm=3.0).run()
+        kinds = [d["kind"] for d in out.decisions]
+        assert kinds[:kinds.index("replan")].count("retry") == 2
+        assert "does not advance" in out.decisions[kinds.index("replan")]["reason"]
+        if frees:
+            assert out.stop == L.STEPS_EXHAUSTED and out.replans == 1
+            assert robot.insertion > CaughtTip.stop_mm + 10.0  # on past where it was caught
+        else:
+            assert out.stop == L.DEVIATION and out.replans == 2 and robot.held
+            assert "does not advance" in out.reason and "2 replans done" in out.reason
 
 
 def test_logging_work_runs_after_each_move_is_sent_never_before_it():
@@ -582,6 +611,39 @@ def test_after_the_first_rolls_fail_the_catheter_backs_the_wire_closer():
     early = [m[1] for m in robot.moves if "retry1-" in m[0]]
     assert all(m.guidewire_insertion_mm - m.catheter_insertion_mm >= 12.0 - 1e-9 for m in early
                if m.catheter_insertion_mm > 0)
+
+
+def test_a_catheter_lead_that_hides_the_wire_is_given_back_once_a_step_runs_blind():
+    """With the plan's catheter 12 mm behind, the lead (6 mm) leaves less than min_exposed_mm
+    (8) of wire out: the wire cannot be seen there. Each such blind step gives the lead
+    back (each retry from the fifth on sets it again), so the tip is seen at the next step
+    and the run reaches the goal within max_blind_steps 2 (without: the tip is lost)."""
+    clock, robot = Clock(), RollRobot()
+    plan = straight_plan(n=7)
+    plan["execution"] = {"follow_gap_mm": 12.0}
+    for s in plan["steps"]:
+        s["absolute"]["catheter_insertion_mm"] = max(
+            0.0, s["absolute"]["guidewire_insertion_mm"] - 12.0)
+    cath = {"mm": 0.0}
+
+    class Robot(RollRobot):
+        def move(self, target, move_id):
+            super().move(target, move_id)
+            cath["mm"] = target.catheter_insertion_mm
+
+    robot = Robot()
+    tip = RollSensitiveTip(robot, clock,
+                           visible=lambda i: robot.insertion - cath["mm"] >= 8.0 - 1e-9)
+    events = []
+    out = make_loop(robot, tip, clock, plan=plan, sink=events.append, min_exposed_mm=8.0,
+                    max_blind_steps=2, observable=lambda px, axes: axes["guidewire_insertion_mm"]
+                    - axes["catheter_insertion_mm"] >= 8.0 - 1e-9).run()
+    assert out.stop == L.GOAL
+    exposes = [e for e in events if e["type"] == "expose"]
+    assert exposes and all(e["exposed_mm"] < 8.0 <= e["exposed_mm"] + L.CATHETER_LEAD_MM
+                           for e in exposes)
+    last = robot.moves[-1][1]
+    assert last.guidewire_insertion_mm - last.catheter_insertion_mm == pytest.approx(12.0)
 
 
 def test_roll_offsets_are_taken_back_by_whole_turns_beyond_the_wrap():

@@ -110,7 +110,8 @@ class Plan:
                   "start_direction": (None if self.start_direction is None
                                       else list(self.start_direction)),
                   "nodes": [n.to_dict() for n in self.nodes],
-                  "steps": [dict(s) for s in self.steps]})
+                  "steps": [{k: v.copy() if isinstance(v, (dict, list)) else v
+                             for k, v in s.items()} for s in self.steps]})  # a copy to change
         return d
 
     def to_json(self, path: str | Path | None = None) -> str:
