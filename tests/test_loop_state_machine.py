@@ -591,16 +591,22 @@ def test_steps_the_tip_cannot_be_observed_run_open_loop_only_a_few_in_a_row():
     assert L.decide_blind(1, 3, L.LoopLimits(max_blind_steps=3)).kind == "continue"
 
 
+def following_plan(gap_mm: float, n: int = 7) -> dict:
+    """straight_plan with the catheter following gap_mm behind the wire."""
+    plan = straight_plan(n=n)
+    plan["execution"] = {"follow_gap_mm": gap_mm}
+    for s in plan["steps"]:
+        s["absolute"]["catheter_insertion_mm"] = max(
+            0.0, s["absolute"]["guidewire_insertion_mm"] - gap_mm)
+    return plan
+
+
 def test_after_the_first_rolls_fail_the_catheter_backs_the_wire_closer():
     """The roll search turns both tools; from the LEAD_AFTER_RETRIES-th attempt on the
     following catheter also comes CATHETER_LEAD_MM closer behind the wire (its angled tip
     directs the wire), and stays there once the search succeeds."""
     clock, robot = Clock(), RollRobot()
-    plan = straight_plan(n=7)
-    plan["execution"] = {"follow_gap_mm": 12.0}
-    for s in plan["steps"]:
-        s["absolute"]["catheter_insertion_mm"] = max(
-            0.0, s["absolute"]["guidewire_insertion_mm"] - 12.0)
+    plan = following_plan(12.0)
     out = make_loop(robot, RollSensitiveTip(robot, clock), clock, plan=plan).run()
     assert out.stop == L.GOAL
     retries = [d for d in out.decisions if d["kind"] == "retry"]
@@ -618,12 +624,8 @@ def test_a_catheter_lead_that_hides_the_wire_is_given_back_once_a_step_runs_blin
     (8) of wire out: the wire cannot be seen there. Each such blind step gives the lead
     back (each retry from the fifth on sets it again), so the tip is seen at the next step
     and the run reaches the goal within max_blind_steps 2 (without: the tip is lost)."""
-    clock, robot = Clock(), RollRobot()
-    plan = straight_plan(n=7)
-    plan["execution"] = {"follow_gap_mm": 12.0}
-    for s in plan["steps"]:
-        s["absolute"]["catheter_insertion_mm"] = max(
-            0.0, s["absolute"]["guidewire_insertion_mm"] - 12.0)
+    clock = Clock()
+    plan = following_plan(12.0)
     cath = {"mm": 0.0}
 
     class Robot(RollRobot):
