@@ -22,8 +22,7 @@ it, turned by the next RETRY_ROLLS_DEG offset (nearest first), and advanced step
 after max_retries the loop replans from the observed tip (from back in the route when no
 route leaves from the tip; when none does there either, the roll search starts over from a
 turned base, up to max_replans). From the fifth retry on, the following catheter comes
-CATHETER_LEAD_MM closer behind the wire, until a step cannot see the tip because of it
-(the wire less than min_exposed_mm out: the lead is given back). A tip that does not advance with the wire fed
+CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the wire fed
 (stall_mm) is retried the same way, its useless insertion taken back; at most
 max_blind_steps steps in a row run without seeing the tip. Every target is clamped to the
 start configuration before it is sent, split into moves of bounded size, and never sent
@@ -609,7 +608,6 @@ class NavigationLoop:
                 st.lost_at_edge = 1
             if not expect and not obs.found and obs.event == "":
                 st.blind_steps += 1
-                self._expose(axes)
                 dec = decide_blind(k, st.blind_steps, lim)
                 self.decisions.append(dec.to_dict())
                 self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
@@ -700,17 +698,6 @@ class NavigationLoop:
             lag = dec.lag_mm if np.isfinite(dec.lag_mm) else dec.shortfall_mm  # as decided
             st.window_arc_mm = tip_arc_mm(self.points_px, k, lag, self.mm_per_px)
             st.feed_mm = 0.0
-
-    def _expose(self, axes: dict) -> None:
-        """A step sent blind with the wire less than min_exposed_mm out of the catheter
-        because of the retries' catheter lead (without it, enough would be out): the
-        following steps keep the catheter where the plan has it (the tip must be seen to
-        be steered)."""
-        st = self.state
-        exposed = axes["guidewire_insertion_mm"] - axes["catheter_insertion_mm"]
-        if exposed < self.limits.min_exposed_mm <= exposed + st.catheter_lead_mm:
-            st.catheter_lead_mm = 0.0
-            self._emit("expose", exposed_mm=exposed, min_exposed_mm=self.limits.min_exposed_mm)
 
     def _look(self, axes: dict) -> None:
         """The tip is hidden (a hook pointing along the beam looks like the catheter's end):

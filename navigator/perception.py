@@ -30,8 +30,7 @@ class PerceptionSettings:
     tool_end_std_mm: float = 4.0  # only the catheter seen: its distal end stands for the tip
                                   # (a wire out of it but unseen is curled or foreshortened
                                   # there), this uncertain; None: the tip is not seen
-    tool_end_gate_mm: float = 12.0  # ... if within this of the tracker's prediction (after
-                                    # a motion, within this and motion_std_px combined)
+    tool_end_gate_mm: float = 12.0  # ... if within this of the tracker's prediction
 
 
 class Perception:
@@ -98,7 +97,7 @@ class Perception:
             pred_px, _ = self.tracker.predict(frame.timestamp)
         det = segment_wire(frame.image, self.mm_per_px, prior_tip_px=pred_px)
         t1 = time.perf_counter()
-        z, std = (det.tip_px, None) if det.found else self._tool_end(det, pred_px, moved)
+        z, std = (det.tip_px, None) if det.found else self._tool_end(det, pred_px)
         track = self.tracker.update(frame.timestamp, z, std)
         t2 = time.perf_counter()
         found = bool(z is not None and track.accepted)
@@ -124,12 +123,10 @@ class Perception:
                                  "tip_from": None if not found else
                                  ("wire" if det.found else "catheter_end")})
 
-    def _tool_end(self, det, pred_px, moved: bool = False) -> tuple[np.ndarray | None,
-                                                                    float | None]:
+    def _tool_end(self, det, pred_px) -> tuple[np.ndarray | None, float | None]:
         """(z (2,) px, std px) when only the catheter was seen and a track predicts the tip:
-        the tool path's end nearest the prediction, if within tool_end_gate_mm of it (in
-        the first frame after a motion, hypot(gate, motion_std_px): the prediction does not
-        know the move); else (None, None)."""
+        the tool path's end nearest the prediction, if within tool_end_gate_mm of it; else
+        (None, None)."""
         from navigator.imaging.segment import CATHETER_ONLY
 
         std_mm = self.settings.tool_end_std_mm
@@ -139,9 +136,6 @@ class Perception:
             return None, None
         ends = np.asarray(tool, float)[[0, -1]]
         gap = np.linalg.norm(ends - np.asarray(pred_px, float), axis=1)
-        gate_px = self.settings.tool_end_gate_mm / self.mm_per_px
-        if moved:
-            gate_px = float(np.hypot(gate_px, self.settings.motion_std_px))
-        if gap.min() > gate_px:
+        if gap.min() * self.mm_per_px > self.settings.tool_end_gate_mm:
             return None, None
         return ends[int(np.argmin(gap))], std_mm / self.mm_per_px

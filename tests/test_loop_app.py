@@ -255,18 +255,13 @@ def _line_frame(width_px: int, seed: int) -> np.ndarray:
     return np.clip(cv2.GaussianBlur(a, (0, 0), 1.0) + noise, 0, 255).astype(np.uint8)
 
 
-@pytest.mark.parametrize("std_mm, gate_mm, motion_std_px, moved, seen", [
-    (4.0, 12.0, 60.0, True, True), (None, 12.0, 60.0, True, False),
-    (4.0, 0.05, 60.0, False, False),   # beyond the gate, no motion between the frames
-    (4.0, 0.05, 60.0, True, True),     # ... within it once the motion's jump is allowed for
-    (4.0, 0.05, 0.5, True, False)])
+@pytest.mark.parametrize("std_mm, gate_mm", [(4.0, 12.0), (None, 12.0), (4.0, 0.05)])
 def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_track(
-        std_mm, gate_mm, motion_std_px, moved, seen):
+        std_mm, gate_mm):
     """A thin wire ending at (600, 500) starts the track; then only a catheter-wide tool is
     seen (the wire curled or foreshortened at its end): its end nearest the track's
     prediction is the tip, marked as such; not with tool_end_std_mm None, nor when that end
-    lies beyond tool_end_gate_mm of the prediction (combined with motion_std_px in the
-    first frame after a motion)."""
+    lies beyond tool_end_gate_mm of the prediction."""
     from navigator.imaging.sources import Frame
     from navigator.perception import Perception, PerceptionSettings
 
@@ -279,13 +274,12 @@ def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_
 
     tube = straight_tube(60.0, 5.0, 400)
     p = Perception(Feed(), load_carm(), Registration(np.eye(3), np.zeros(3)), tube,
-                   settings=PerceptionSettings(tool_end_std_mm=std_mm, tool_end_gate_mm=gate_mm,
-                                               motion_std_px=motion_std_px))
+                   settings=PerceptionSettings(tool_end_std_mm=std_mm, tool_end_gate_mm=gate_mm))
     first = p.observe(0.0)
     assert first.found and first.meta["tip_from"] == "wire"
-    second = p.observe(0.15 if moved else 0.0)
+    second = p.observe(0.15)
     assert "only catheter visible" in second.meta["reason"]
-    if not seen:
+    if std_mm is None or gate_mm < 1.0:
         assert not second.found and second.meta["tip_from"] is None
     else:
         assert second.found and second.meta["tip_from"] == "catheter_end"

@@ -97,15 +97,14 @@ def back_on_route(obs, catheter_gap_mm=None):
     return replan
 
 
-def make_loop(robot, observer, clock, plan=None, replan=None, in_wrong_branch=None,
-              observable=None, sink=None, **limits):
+def make_loop(robot, observer, clock, plan=None, replan=None, in_wrong_branch=None, **limits):
     plan = plan or straight_plan()
     goal = np.asarray(plan["nodes"][-1]["point"], float)
     return L.NavigationLoop(
         robot, observer, plan, project, MM_PER_PX,
         at_goal=lambda tip_mm, tip_px: tip_mm is not None and np.linalg.norm(tip_mm - goal) < 0.5,
         replan=replan, limits=L.LoopLimits(**limits), clock=clock,
-        in_wrong_branch=in_wrong_branch, observable=observable, sink=sink)
+        in_wrong_branch=in_wrong_branch)
 
 
 def test_perfect_execution_reaches_goal_without_corrections_and_no_motion_repeats():
@@ -617,35 +616,6 @@ def test_after_the_first_rolls_fail_the_catheter_backs_the_wire_closer():
     early = [m[1] for m in robot.moves if "retry1-" in m[0]]
     assert all(m.guidewire_insertion_mm - m.catheter_insertion_mm >= 12.0 - 1e-9 for m in early
                if m.catheter_insertion_mm > 0)
-
-
-def test_a_catheter_lead_that_hides_the_wire_is_given_back_once_a_step_runs_blind():
-    """With the plan's catheter 12 mm behind, the lead (6 mm) leaves less than min_exposed_mm
-    (8) of wire out: the wire cannot be seen there. Each such blind step gives the lead
-    back (each retry from the fifth on sets it again), so the tip is seen at the next step
-    and the run reaches the goal within max_blind_steps 2 (without: the tip is lost)."""
-    clock = Clock()
-    plan = following_plan(12.0)
-    cath = {"mm": 0.0}
-
-    class Robot(RollRobot):
-        def move(self, target, move_id):
-            super().move(target, move_id)
-            cath["mm"] = target.catheter_insertion_mm
-
-    robot = Robot()
-    tip = RollSensitiveTip(robot, clock,
-                           visible=lambda i: robot.insertion - cath["mm"] >= 8.0 - 1e-9)
-    events = []
-    out = make_loop(robot, tip, clock, plan=plan, sink=events.append, min_exposed_mm=8.0,
-                    max_blind_steps=2, observable=lambda px, axes: axes["guidewire_insertion_mm"]
-                    - axes["catheter_insertion_mm"] >= 8.0 - 1e-9).run()
-    assert out.stop == L.GOAL
-    exposes = [e for e in events if e["type"] == "expose"]
-    assert exposes and all(e["exposed_mm"] < 8.0 <= e["exposed_mm"] + L.CATHETER_LEAD_MM
-                           for e in exposes)
-    last = robot.moves[-1][1]
-    assert last.guidewire_insertion_mm - last.catheter_insertion_mm == pytest.approx(12.0)
 
 
 def test_roll_offsets_are_taken_back_by_whole_turns_beyond_the_wrap():
