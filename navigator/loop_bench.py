@@ -115,7 +115,8 @@ def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
         out = Path(tmp.name)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = [(a, t, s, m) for a in anatomies for t in targets for s in range(first_seed, first_seed + seeds) for m in modes]
+    tasks = [(a, t, s, m) for a in anatomies for t in targets
+             for s in range(first_seed, first_seed + seeds) for m in modes]
     probe = stall_probe()
     try:
         if jobs > 1 and len(tasks) > 1:

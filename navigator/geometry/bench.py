@@ -58,7 +58,9 @@ def make_queries(S, n: int, seed: int = 0) -> dict:
             "dir": D, "box": box, "tangent": T}
 
 
-@njit(cache=True)
+# The timing loops are not cached: typed on the kernel passed in, every process would add
+# one more entry to the on-disk cache (it grew to 50 and then failed to save).
+@njit
 def _loop_sample(kernel, S, R):
     acc = 0.0
     for i in range(R.shape[0]):
@@ -67,7 +69,7 @@ def _loop_sample(kernel, S, R):
     return acc
 
 
-@njit(cache=True)
+@njit
 def _loop_closest(kernel, S, P):
     acc = 0.0
     for i in range(P.shape[0]):
@@ -76,7 +78,7 @@ def _loop_closest(kernel, S, P):
     return acc
 
 
-@njit(cache=True)
+@njit
 def _loop_ray(kernel, S, O, D, F):
     acc = 0.0
     for i in range(O.shape[0]):
@@ -85,7 +87,7 @@ def _loop_ray(kernel, S, O, D, F):
     return acc
 
 
-@njit(cache=True)
+@njit
 def _loop_contains(kernel, S, P):
     acc = 0
     for i in range(P.shape[0]):
@@ -93,7 +95,7 @@ def _loop_contains(kernel, S, P):
     return acc
 
 
-@njit(cache=True)
+@njit
 def _loop_adjacent(kernel, S, F, P, T):
     acc = 0
     for i in range(F.shape[0]):
