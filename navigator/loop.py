@@ -815,7 +815,7 @@ class NavigationLoop:
         self.fresh_arrival = None
         if self._replan_from(obs, axes, st.step + 1):
             return True
-        if self.replan_fn is None or st.good_step < 0 or st.replans >= self.limits.max_replans:
+        if st.good_step < 0 or st.replans >= self.limits.max_replans:
             return False
         back = self._back_axes(axes)
         self._command(back, f"plan{st.replans}-replan-back-c{st.commands}", None)
@@ -840,7 +840,7 @@ class NavigationLoop:
     def _replan_from(self, obs: Observation, axes: dict, k: int) -> bool:
         """Plan from the observed tip along the route's direction at node k."""
         st = self.state
-        if self.replan_fn is None or obs.tip_mm is None:
+        if obs.tip_mm is None:  # (only called with a planner: `_execute` holds without one)
             return False
         k = int(np.clip(k, 1, len(self.points) - 1))
         direction = self.points[k] - self.points[max(k - 1, 0)]
