@@ -300,17 +300,19 @@ PLAN_CHUNK = 1000        # iterations grown between two looks at the deadline
 
 def plan_by(deadline: float | None, anatomy, target: str, start_point, start_direction,
             params):
-    """`planner.plan`, grown in chunks of PLAN_CHUNK iterations (the tree continued) until
-    a path, params.max_iterations, or time.perf_counter() passing `deadline` (None: one go)."""
+    """`planner.plan` without robot steps, grown in chunks of PLAN_CHUNK iterations (the
+    tree continued) until a path, params.max_iterations, or time.perf_counter() passing
+    `deadline` (None: one go)."""
     from navigator.planning.planner import plan
 
     if deadline is None:
-        return plan(anatomy, target, start_point, start_direction, params)
+        return plan(anatomy, target, start_point, start_direction, params, with_steps=False)
     p, done = None, 0
     while True:
         n = min(PLAN_CHUNK, params.max_iterations - done)
         p = plan(anatomy, target, start_point, start_direction,
-                 replace(params, max_iterations=n), tree=None if p is None else p.tree)
+                 replace(params, max_iterations=n), tree=None if p is None else p.tree,
+                 with_steps=False)
         done += n
         if p.success or done >= params.max_iterations or time.perf_counter() >= deadline:
             return p
@@ -326,6 +328,7 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
     (excursion, length) is in `plan.stats["feasibility"]`. budget_s: stop trying (and
     growing) once this much wall time has passed (replanning). accept(plan) -> bool: a
     further test a plan must pass (replanning: its route stays in the C-arm's view)."""
+    from navigator.kinematics import plan_steps
     from navigator.planning.planner import PlannerParams
 
     deadline = None if budget_s is None else time.perf_counter() + budget_s
@@ -360,7 +363,9 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
                     f"by more than {MAX_EXCURSION_MM} mm: {tried}")
     elif p is not None and p.success:  # every feasible plan was refused by `accept`
         p = replace(p, success=False, reason=f"no plan tried passed the acceptance test: {tried}")
-    return replace(p, stats={**(p.stats or {}), "feasibility": tried})
+    # robot steps (eq. d_g, d_c, phi) for the kept plan only: they cost ~1.3 ms a plan
+    return replace(p, steps=tuple(plan_steps(p.nodes)),
+                   stats={**(p.stats or {}), "feasibility": tried})
 
 
 def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

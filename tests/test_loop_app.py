@@ -53,6 +53,19 @@ def test_plan_leaving_the_lumen_is_replaced_by_a_feasible_one(classic):
     assert A.path_excursion_mm(classic, [n.point for n in p.nodes]).max() <= A.MAX_EXCURSION_MM
 
 
+def test_only_the_kept_plan_gets_robot_steps(classic, monkeypatch):
+    """The seeds tried are planned without steps; the kept plan's are eq. d_g/d_c/phi of
+    its nodes, computed once."""
+    from navigator import kinematics
+
+    calls = []
+    real = kinematics.plan_steps
+    monkeypatch.setattr(kinematics, "plan_steps", lambda nodes: calls.append(1) or real(nodes))
+    p = A.make_plan(classic, "RCCA", 0)  # seed 0 is tried and refused (test above)
+    assert len(p.stats["feasibility"]) >= 2 and calls == [1]
+    assert list(p.steps) == real(p.nodes) and len(p.steps) == len(p.nodes) - 1
+
+
 def test_execution_plan_carries_lumen_centres_and_reaches_on_to_the_target(classic):
     p = A.make_plan(classic, "LCCA", 0)
     d = A.execution_plan(p, "steered", [0, -1.0, 0], classic)

@@ -226,7 +226,7 @@ def root_direction(axis: np.ndarray, n_init: np.ndarray, tau_bend_deg: float) ->
 def plan(anatomy, target: str, start_point=None, start_direction=None,
          params: PlannerParams = PlannerParams(), backend: str = "fast",
          tree: PlannerTree | None = None, catheter: str | None = None,
-         snap_mm: float = 0.5) -> Plan:
+         snap_mm: float = 0.5, with_steps: bool = True) -> Plan:
     """Plan a path from a start point (mm, in the lumen) to `target` ("LCCA" / "RCCA").
 
     start_point / start_direction (mm / unit): the wire tip and its axis; the start node is
@@ -238,7 +238,8 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
     None: the anatomy's 'start' landmark, else the descending aorta landmark, along the
     vessel axis towards the arch (`start.default_start`). Deterministic for params.seed. `catheter` only labels the
     plan (theta comes from params). Returns a Plan; success False with `reason` when no
-    path was found within params.max_iterations.
+    path was found within params.max_iterations. with_steps False: no robot steps (for a
+    caller that picks one of several plans and computes the kept one's).
     """
     from navigator.kinematics import plan_steps
     from navigator.planning import rrt
@@ -309,7 +310,8 @@ def plan(anatomy, target: str, start_point=None, start_direction=None,
     return Plan(anatomy=anatomy.name or str(anatomy.source), target=tgt, success=success,
                 iterations=int(st[rrt.ST_ITER]), time_s=dt, tree_size=T.n, catheter=catheter,
                 theta_deg=float(params.theta_deg), nodes=nodes,
-                steps=tuple(plan_steps(nodes)), reason=reason, backend=backend,
+                steps=tuple(plan_steps(nodes)) if with_steps else (), reason=reason,
+                backend=backend,
                 seed=int(params.seed), params=asdict(params),
                 start_point=tuple(float(x) for x in sp),
                 start_direction=tuple(float(x) for x in sd), stats=stats, tree=T)
