@@ -90,6 +90,43 @@ def test_replay_reports_a_decision_that_differs(short_run, tmp_path):
     assert len(rep["differences"]) == 1 and rep["differences"][0]["recorded"] == "hold"
 
 
+def test_twin_mechanics_replayed_from_a_recording_match_its_ground_truth(short_run):
+    """Replayed where the run solved them (start axes, then the last target before each
+    frame looked at, rounded as the driver sends it), the tools land on the recorded true
+    tips to float precision: what-if runs can start from any recorded state."""
+    from navigator.twin.whatif import replay_mechanics
+
+    _res, rec = short_run
+    r = Recording.open(rec)
+    truth = r.frame_events()
+    _mech, last, _pre, frames = replay_mechanics(rec)
+    assert len(frames) >= 10
+    for i, sh in frames.items():
+        t = truth[i]["truth"]
+        assert np.linalg.norm(np.asarray(t["guidewire_tip"]) - sh.guidewire_tip) < 1e-3
+        assert np.linalg.norm(np.asarray(t["catheter_tip"]) - sh.catheter_tip) < 1e-3
+    # stopped before the fifth command: the fourth is the last target solved
+    cmds = [e for e in r.events() if e.get("type") == "command"]
+    _m, last4, _p, f4 = replay_mechanics(rec, until=lambda e: e == cmds[4])
+    assert last4 == cmds[3]["axes"] and len(f4) < len(frames)
+
+
+def test_only_a_twin_recording_can_have_its_mechanics_replayed(short_run, tmp_path):
+    import shutil
+
+    from navigator.errors import InputError
+    from navigator.twin.whatif import replay_mechanics
+
+    _res, rec = short_run
+    copy = tmp_path / "video"
+    shutil.copytree(rec, copy)
+    s = json.loads((copy / "session.json").read_text())
+    s["configuration"]["source"] = "video:run.mkv"
+    (copy / "session.json").write_text(json.dumps(s))
+    with pytest.raises(InputError, match="digital twin"):
+        replay_mechanics(copy)
+
+
 def test_analyze_command_reports_tracking_error_on_the_run(short_run, tmp_path):
     _res, rec = short_run
     out = tmp_path / "analysis"
