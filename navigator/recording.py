@@ -183,6 +183,17 @@ def check_anatomy(session: dict, anatomy: Any) -> None:
             f"{len(anatomy.faces)} loaded); load it with the recorded spec/faces")
 
 
+def recorded_anatomy(session: dict):
+    """The anatomy a recording was made on, reloaded from its session's reference (spec,
+    faces) and checked against the recorded hash (`check_anatomy`)."""
+    from navigator.anatomy import load
+
+    ref = session["anatomy"]
+    anatomy = load(ref.get("spec") or ref.get("name"), faces=ref.get("faces"))
+    check_anatomy(session, anatomy)
+    return anatomy
+
+
 # ----------------------------------------------------------------------------- frames I/O
 def frame_relpath(index: int) -> str:
     return f"{FRAMES_DIR}/{index:06d}.png"

@@ -39,11 +39,10 @@ def recorded_motion(frame) -> bool:
 
 def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None = None) -> dict:
     """{"decisions", "agree", "differences": [...]} for a recording made by `run`/`demo`."""
-    from navigator.anatomy import load
     from navigator.app import goal_checker
     from navigator.imaging.carm import CArm
     from navigator.perception import Perception
-    from navigator.recording import Recording, check_anatomy
+    from navigator.recording import Recording, recorded_anatomy
     from navigator.registration import Registration
     from navigator.viz import RunLogger
 
@@ -53,9 +52,7 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
         if key not in s:
             raise InputError(f"{rec.dir}/session.json has no {key!r}; replay needs a recording "
                              "written by `navigator run` or `navigator demo`")
-    ref = s["anatomy"]
-    anatomy = load(ref.get("spec") or ref.get("name"), faces=ref.get("faces"))
-    check_anatomy(s, anatomy)
+    anatomy = recorded_anatomy(s)
     carm = CArm(**s["calibration"]["carm"])
     r = s["registration"]
     registration = Registration(np.asarray(r["R"], float), np.asarray(r["t_mm"], float))

@@ -37,8 +37,7 @@ def replay_mechanics(recording: str | Path, until=None):
     whole run). last_axes: the last target (AXES dict, mm / deg, robot frame) solved (a
     target not yet looked at is not solved, as in the run); pre_insert_mm: tool length in
     at axis 0; frames: {frame index: replayed ToolShapes} of every frame looked at."""
-    from navigator.anatomy import load
-    from navigator.recording import Recording, check_anatomy
+    from navigator.recording import Recording, recorded_anatomy
     from navigator.robot.config import load_config
     from navigator.twin.mechanics import WireMechanics
     from navigator.twin.params import load_twin_params
@@ -49,9 +48,8 @@ def replay_mechanics(recording: str | Path, until=None):
     if not twin or s.get("configuration", {}).get("source") != "sim":
         raise InputError(f"{rec.dir}: not a recording of the digital twin (--source sim); "
                          "only a twin's mechanics can be replayed")
-    ref, plan = s["anatomy"], s["plan"]
-    anatomy = load(ref.get("spec") or ref.get("name"), faces=ref.get("faces"))
-    check_anatomy(s, anatomy)
+    plan = s["plan"]
+    anatomy = recorded_anatomy(s)
     start = np.asarray(plan["start_point"], float)
     pre = float(np.linalg.norm(np.asarray(plan["nodes"][0]["point"], float) - start))
     decimals = load_config().decimals
