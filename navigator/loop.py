@@ -853,6 +853,7 @@ class NavigationLoop:
         if new is None or len(plan_steps(new)) == 0:
             return False
         self._set_plan(new)
+        st.good_step = -1  # no step of the new plan has had its tip in the route yet
         # the new steps start where the tools are: target_axes adds the offsets back
         st.base = {a: axes[a] for a in AXES}
         st.base["guidewire_insertion_mm"] -= st.insertion_offset_mm

@@ -62,9 +62,31 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
                                   "latency_over_budget",
                                   "true_tip_error_mm_max", "steps", "frames")})
     row["stage_ms"] = s["stage_ms"]
+    row["ended_in"] = ended_in(anatomy, res.final_true_tip_mm)
     row["tracking_error_mm_max"] = an["tracking_error_mm"].get("max")
     row["tracking_error_mm_mean"] = an["tracking_error_mm"].get("mean")
     return row
+
+
+def ended_in(anatomy: str, tip_mm) -> str | None:
+    """Where the twin's true tip ended: "LSA 32 mm" (vessel, mm past its ostium; see
+    `phantoms.vessel_at`), None for a mesh or without ground truth."""
+    from navigator.anatomy.phantoms import PHANTOMS, vessel_at
+
+    if anatomy not in PHANTOMS or tip_mm is None:
+        return None
+    name, depth = vessel_at(anatomy, tip_mm)
+    return f"{name} {depth:.0f} mm"
+
+
+def _failures_ended_in(rows: list[dict]) -> dict:
+    """vessel -> how many runs that missed the goal ended with the true tip in it."""
+    out: dict[str, int] = {}
+    for r in rows:
+        if not r.get("true_success") and r.get("ended_in"):
+            name = r["ended_in"].split()[0]
+            out[name] = out.get(name, 0) + 1
+    return dict(sorted(out.items()))
 
 
 def _agg(rows: list[dict]) -> dict:
@@ -90,6 +112,7 @@ def _agg(rows: list[dict]) -> dict:
             "commands_over_latency_budget": stat("latency_over_budget", sum),
             "replan_ms_max": stat("replan_ms_max", max),
             "commands_mean": stat("commands", np.mean),
+            "failures_ended_in": _failures_ended_in(rows),
             **{f"{k}_median": _stage(rows, k) for k in STAGES}}
 
 
@@ -157,8 +180,8 @@ def print_table(res: dict) -> None:
 
     c = Console()
     t = Table(title="bench loop: runs")
-    cols = ("anatomy", "target", "seed", "mode", "stop", "true_success", "duration_s",
-            "commands", "corrections", "replans", "tracking_error_mm_max",
+    cols = ("anatomy", "target", "seed", "mode", "stop", "ended_in", "true_success",
+            "duration_s", "commands", "corrections", "replans", "tracking_error_mm_max",
             "true_tip_error_mm_max", "latency_ms_max")
     for col in cols:
         t.add_column(col)

@@ -122,6 +122,12 @@ def test_bench_loop_smoke_runs_one_closed_run_and_reports_stage_latency(tmp_path
     agg = _agg([row])
     assert agg["runs"] == 1 and agg["segment_ms_median"] is not None
     assert agg["commands_over_latency_budget"] == row["latency_over_budget"]
+    # 6 commands in, the true tip is still in the aorta, short of the arch's branches (the
+    # LSA leaves it 100 mm from the root): so the failure reads
+    vessel, depth = row["ended_in"].split()[:2]
+    assert vessel == "aorta" and 100.0 < float(depth) < 340.0  # mm from the aortic root
+    assert agg["failures_ended_in"] == {"aorta": 1}
+    assert _agg([dict(row, true_success=True)])["failures_ended_in"] == {}
 
 
 def test_bench_loop_command_runs_the_seeds_asked_for_in_both_modes():

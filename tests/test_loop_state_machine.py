@@ -270,6 +270,37 @@ def test_a_replan_failing_in_a_wrong_branch_pulls_the_tools_out_of_it_and_plans_
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
 
 
+def test_a_second_replan_in_a_shorter_new_plan_does_not_index_the_old_plans_steps():
+    """The tip was on the route up to step 4 of a 7-step plan, then left it; the new plan
+    has 2 steps and the tip leaves it too, where no route starts: pulling back "behind the
+    last good step" must not look up step 4 of the old plan in the new one (it used to
+    raise IndexError), and the loop holds with a reason."""
+    clock, robot = Clock(), RollRobot()
+    plans = []
+
+    class OffAfter(TipFollowsInsertion):
+        def observe(self, after):
+            limit = 22.0 if not plans else plans[-1] + 1.0  # off again at the new step 1
+            self.lateral = 4.0 if robot.insertion > limit else 0.0
+            return super().observe(after)
+
+    obs = OffAfter(robot, clock)
+
+    def replan(start_mm, direction):
+        if plans:
+            return None  # from inside the second wrong branch: no route
+        plans.append(robot.insertion)
+        plan = straight_plan(n=3)
+        for n in plan["nodes"]:
+            n["point"][2] += start_mm[2]
+        return plan
+
+    out = make_loop(robot, obs, clock, plan=straight_plan(n=8), replan=replan, max_retries=0,
+                    max_replans=3).run()
+    assert len(plans) == 1 and out.replans == 3  # the good one, then two from the branch
+    assert out.stop == L.PLAN_FAILED and robot.held
+
+
 def test_a_new_plan_starts_with_the_wire_out_of_a_following_catheter():
     """The catheter had been run up to the wire's tip (its launch) when the tip left the
     route; the replanned steps first pull it back min_exposed_mm behind the tip (a wire

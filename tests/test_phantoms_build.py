@@ -312,3 +312,21 @@ def test_bad_requests_raise_clear_input_errors():
         P.phantom_centerlines("giraffe")
     with pytest.raises(InputError, match="unknown phantom"):
         P.branch_takeoff("giraffe")
+
+
+def test_vessel_at_counts_a_branch_from_its_ostium_on(kind):
+    """A point on a branch's centerline beyond its ostium is in that branch, at the arc
+    length from the ostium; the part of the branch's centerline still inside the parent's
+    lumen reads as the parent (a tip beside an ostium is not yet in the branch)."""
+    vs = {v.name: v for v in P._vessels_cached(kind)}
+    for name in ("BCA", "LCCA", "LSA"):
+        v = vs[name]
+        i0 = P._ostium_index(v, vs[v.parent])
+        got, depth = P.vessel_at(kind, v.points[i0 + 10])
+        assert got == name
+        assert depth == pytest.approx(P._arclength(v.points[i0:i0 + 11])[-1], abs=1e-6)
+        assert i0 > 5 and P.vessel_at(kind, v.points[0])[0] == v.parent  # 11-20 mm inside
+    assert P.vessel_at(kind, vs["aorta"].points[5]) == ("aorta", pytest.approx(
+        P._arclength(vs["aorta"].points[:6])[-1]))
+    with pytest.raises(InputError, match="unknown phantom"):
+        P.vessel_at("nope", [0, 0, 0])

@@ -270,6 +270,35 @@ def _ostium_index(v: Vessel, parent: Vessel) -> int:
     return len(v.points) - 1
 
 
+@lru_cache(maxsize=8)
+def _beyond_ostia(kind: str) -> tuple[tuple[str, np.ndarray, np.ndarray], ...]:
+    """(name, points, radii) per vessel, each branch from its ostium on."""
+    vs = {v.name: v for v in _vessels_cached(kind)}
+    out = []
+    for v in vs.values():
+        i0 = 0 if v.parent is None else _ostium_index(v, vs[v.parent])
+        out.append((v.name, v.points[i0:], v.radii[i0:]))
+    return tuple(out)
+
+
+def vessel_at(kind: str, point) -> tuple[str, float]:
+    """(vessel, depth_mm): the phantom vessel whose centerline is nearest `point` (3,) mm
+    relative to its radius, and the arc length from its ostium (its wall crossing) to the
+    nearest centerline point there (the aorta: from the root). A branch counts only from
+    its ostium on: its centerline starts inside the parent's lumen, where a tip beside the
+    ostium would otherwise read as inside the branch."""
+    if kind not in PHANTOMS:
+        raise InputError(f"unknown phantom {kind!r}; choose one of {', '.join(PHANTOMS)}")
+    p = np.asarray(point, float).reshape(3)
+    best = (np.inf, "", 0.0)
+    for name, pts, radii in _beyond_ostia(kind):
+        d = np.linalg.norm(pts - p, axis=1)
+        i = int(np.argmin(d))
+        if d[i] / radii[i] < best[0]:
+            best = (d[i] / radii[i], name, float(_arclength(pts[: i + 1])[-1]))
+    return best[1], best[2]
+
+
 def branch_takeoff(kind: str) -> dict[str, tuple[float, float]]:
     """branch -> (alpha_deg, radius_mm): takeoff angle (module docstring) and branch radius."""
     vs = {v.name: v for v in _vessels_cached(kind)}
