@@ -854,6 +854,7 @@ class NavigationLoop:
             return False
         self._set_plan(new)
         st.good_step = -1  # no step of the new plan has had its tip in the route yet
+        st.trouble_step, st.retries = -1, 0  # and its roll search starts afresh
         # the new steps start where the tools are: target_axes adds the offsets back
         st.base = {a: axes[a] for a in AXES}
         st.base["guidewire_insertion_mm"] -= st.insertion_offset_mm

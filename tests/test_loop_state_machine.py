@@ -301,6 +301,39 @@ def test_a_second_replan_in_a_shorter_new_plan_does_not_index_the_old_plans_step
     assert out.stop == L.PLAN_FAILED and robot.held
 
 
+def test_a_new_plan_gets_its_own_roll_search():
+    """The retries spent at step 5 of the old plan, the loop replans; when the tip leaves the
+    new plan at its step 1 it is retried (retract and rotate) again, not replanned at once
+    (the trouble step used to stay an index into the old plan, the retries spent)."""
+    clock, robot = Clock(), RollRobot()
+    plans = []
+
+    class OffTwice(TipFollowsInsertion):
+        def observe(self, after):
+            off = (robot.insertion > 22.0 and not plans) or (  # until a retry turns it
+                plans and robot.insertion > plans[-1][0] + 1.0
+                and abs(robot.rotation - plans[-1][1]) < 1e-6)
+            self.lateral = 4.0 if off else 0.0
+            return super().observe(after)
+
+    def replan(start_mm, direction):
+        plans.append((robot.insertion, robot.rotation))
+        plan = straight_plan(n=4)
+        for n in plan["nodes"]:
+            n["point"][2] += start_mm[2]
+        return plan
+
+    loop = make_loop(robot, OffTwice(robot, clock), clock, plan=straight_plan(n=8),
+                     replan=replan, max_retries=2, goal_mm=50.0)
+    loop.at_goal = lambda m, p: False
+    out = loop.run()
+    kinds = [d["kind"] for d in out.decisions]
+    first = kinds.index("replan")
+    assert kinds[:first].count("retry") == 2
+    assert "retry" in kinds[first + 1:]  # the new plan's trouble is retried first
+    assert out.replans == len(plans) == 1
+
+
 def test_a_new_plan_starts_with_the_wire_out_of_a_following_catheter():
     """The catheter had been run up to the wire's tip (its launch) when the tip left the
     route; the replanned steps first pull it back min_exposed_mm behind the tip (a wire
