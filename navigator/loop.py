@@ -501,6 +501,9 @@ class NavigationLoop:
         self.plan = plan
         ex = plan.get("execution", {}) if isinstance(plan, dict) else {}
         self.state.catheter_follows = ex.get("follow_gap_mm") is not None
+        # step indices belong to a plan: no step of this one has had its tip in the route
+        # yet, and its roll search starts afresh
+        self.state.good_step, self.state.trouble_step, self.state.retries = -1, -1, 0
         self.points = node_centres(plan)
         self.contacts = node_points(plan)
         self.steps = plan_steps(plan)
@@ -853,8 +856,6 @@ class NavigationLoop:
         if new is None or len(plan_steps(new)) == 0:
             return False
         self._set_plan(new)
-        st.good_step = -1  # no step of the new plan has had its tip in the route yet
-        st.trouble_step, st.retries = -1, 0  # and its roll search starts afresh
         # the new steps start where the tools are: target_axes adds the offsets back
         st.base = {a: axes[a] for a in AXES}
         st.base["guidewire_insertion_mm"] -= st.insertion_offset_mm

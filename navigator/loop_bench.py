@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import tempfile
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -81,12 +82,9 @@ def ended_in(anatomy: str, tip_mm) -> str | None:
 
 def _failures_ended_in(rows: list[dict]) -> dict:
     """vessel -> how many runs that missed the goal ended with the true tip in it."""
-    out: dict[str, int] = {}
-    for r in rows:
-        if not r.get("true_success") and r.get("ended_in"):
-            name = r["ended_in"].split()[0]
-            out[name] = out.get(name, 0) + 1
-    return dict(sorted(out.items()))
+    n = Counter(r["ended_in"].split()[0] for r in rows
+                if not r.get("true_success") and r.get("ended_in"))
+    return dict(sorted(n.items()))
 
 
 def _agg(rows: list[dict]) -> dict:

@@ -271,13 +271,14 @@ def _ostium_index(v: Vessel, parent: Vessel) -> int:
 
 
 @lru_cache(maxsize=8)
-def _beyond_ostia(kind: str) -> tuple[tuple[str, np.ndarray, np.ndarray], ...]:
-    """(name, points, radii) per vessel, each branch from its ostium on."""
+def _beyond_ostia(kind: str) -> tuple[tuple[str, np.ndarray, np.ndarray, np.ndarray], ...]:
+    """(name, points, radii, arc length from the ostium) per vessel, each branch from its
+    ostium on."""
     vs = {v.name: v for v in _vessels_cached(kind)}
     out = []
     for v in vs.values():
         i0 = 0 if v.parent is None else _ostium_index(v, vs[v.parent])
-        out.append((v.name, v.points[i0:], v.radii[i0:]))
+        out.append((v.name, v.points[i0:], v.radii[i0:], _arclength(v.points[i0:])))
     return tuple(out)
 
 
@@ -291,11 +292,11 @@ def vessel_at(kind: str, point) -> tuple[str, float]:
         raise InputError(f"unknown phantom {kind!r}; choose one of {', '.join(PHANTOMS)}")
     p = np.asarray(point, float).reshape(3)
     best = (np.inf, "", 0.0)
-    for name, pts, radii in _beyond_ostia(kind):
+    for name, pts, radii, arc in _beyond_ostia(kind):
         d = np.linalg.norm(pts - p, axis=1)
         i = int(np.argmin(d))
         if d[i] / radii[i] < best[0]:
-            best = (d[i] / radii[i], name, float(_arclength(pts[: i + 1])[-1]))
+            best = (d[i] / radii[i], name, float(arc[i]))
     return best[1], best[2]
 
 
