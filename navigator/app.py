@@ -293,6 +293,7 @@ def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndar
 # classic RCCA seed 0 launches 13.6 mm through tissue from the LCCA into the RCCA).
 MAX_EXCURSION_MM = 1.0
 PLAN_ATTEMPTS = 4
+PLAN_MORE_ATTEMPTS = 8  # when none of the first PLAN_ATTEMPTS passes: up to this many more
 REPLAN_ATTEMPTS = 2
 LATENCY_BUDGET_MS = 50.0  # frame arrival to command out (issue: per-frame latency budget)
 PLAN_CHUNK = 1000        # iterations grown between two looks at the deadline
@@ -320,11 +321,13 @@ def plan_by(deadline: float | None, anatomy, target: str, start_point, start_dir
 
 def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
               max_iterations: int = 60_000, attempts: int = PLAN_ATTEMPTS,
-              budget_s: float | None = None, accept=None):
+              budget_s: float | None = None, accept=None,
+              more_attempts: int = PLAN_MORE_ATTEMPTS):
     """The shortest of the planner's plans for seeds seed + 7919 i (i < attempts) whose
     segments stay inside the lumen (within MAX_EXCURSION_MM): RRT paths wander, and a rod
     pushed from the groin follows the shortest route far better than a detour over the
-    arch's walls. If none passes, the least bad one with `success` False. Every tried seed
+    arch's walls. If none passes, up to `more_attempts` further seeds until one does; if
+    none does, the least bad one with `success` False. Every tried seed
     (excursion, length) is in `plan.stats["feasibility"]`. budget_s: stop trying (and
     growing) once this much wall time has passed (replanning). accept(plan) -> bool: a
     further test a plan must pass (replanning: its route stays in the C-arm's view)."""
@@ -334,8 +337,10 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
     deadline = None if budget_s is None else time.perf_counter() + budget_s
     tried, best, worst_ok = [], None, None    # best: (length, plan); worst_ok: (excursion, plan)
     p = None
-    for i in range(max(1, attempts)):
+    for i in range(max(1, attempts) + max(0, more_attempts)):
         if i > 0 and deadline is not None and time.perf_counter() >= deadline:
+            break
+        if i >= attempts and best is not None:
             break
         s = seed + 7919 * i
         p = plan_by(deadline, anatomy, target, start_point, start_direction,
@@ -681,6 +686,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                 # two seeds at most, within replan_budget_s: the replan budget is 50 ms
                 p = make_plan(anatomy, cfg.target, cfg.seed + 1, inside_point(anatomy, start_mm),
                               direction, cfg.replan_iterations, attempts=REPLAN_ATTEMPTS,
+                              more_attempts=0,
                               budget_s=cfg.replan_budget_s, accept=in_view)
             except InputError:
                 return None

@@ -23,7 +23,9 @@ after max_retries the loop replans from the observed tip (from back in the route
 route leaves from the tip; when none does there either, the roll search starts over from a
 turned base, up to max_replans). From the fifth retry on, the following catheter comes
 CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the wire fed
-(stall_mm) is retried the same way, its useless insertion taken back; at most
+(stall_mm) is retried the same way, its useless insertion taken back, except within
+park_within_mm of the route's end: there the following catheter stays where it is and the
+wire alone goes on (park; both pushed together buckle in the arch). At most
 max_blind_steps steps in a row run without seeing the tip. Every target is clamped to the
 start configuration before it is sent, split into moves of bounded size, and never sent
 twice in a row; move ids are unique.
@@ -96,6 +98,10 @@ class LoopLimits:
     max_steps: int = 400           # commands sent, corrections included
     min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
                                    # the robot's travel starts there and it refuses below)
+    park_within_mm: float = 40.0   # a tip that stalls this close to the route's end (along
+                                   # the projected route): the following catheter stays
+                                   # where it is and the wire alone goes on (the two pushed
+                                   # together buckle in the arch)
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
                                    # a following catheter (a wire pulled back into it by the
                                    # retractions can be neither seen nor steered)
@@ -123,7 +129,8 @@ class Observation:
 class Decision:
     """One decision of the loop and the inputs it was taken from."""
 
-    kind: str                      # continue | correct | skip | retry | replan | look | goal | hold
+    kind: str                      # continue | correct | skip | retry | replan | look | park
+                                   # | goal | hold
     step: int
     reason: str
     deviation_mm: float = float("nan")
@@ -165,6 +172,7 @@ class LoopState:
     last_axes: dict | None = None  # the last target sent
     catheter_follows: bool = False # corrections move the catheter with the wire
     catheter_lead_mm: float = 0.0  # the catheter this much closer behind the wire (retries)
+    catheter_parked_mm: float = float("nan")  # a parked catheter's insertion (nan: it follows)
 
 
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
@@ -384,6 +392,12 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                                 lag_mm=short)
             return Decision("hold", k, f"{why}, {state.replans} replans done", dev, short,
                             stop=DEVIATION, lag_mm=short)
+        to_end = (tip_arc_mm(path_px, len(path_px) - 1, 0.0, mm_per_px) - arc_mm
+                  if path_px is not None else float("inf"))
+        if state.catheter_follows and not np.isfinite(state.catheter_parked_mm) and (
+                to_end <= limits.park_within_mm):
+            return Decision("park", k, f"{stall}, {to_end:.1f} mm before the route's end: the "
+                            "catheter stays, the wire alone goes on", dev, short, lag_mm=short)
         return Decision("retry", k, f"{stall}: retract and rotate (attempt {state.retries + 1}"
                         f" of {limits.max_retries})", dev, short, lag_mm=short, stall_mm=buckled)
     # a tip ahead is never pulled back (that loses the gained route): when it has passed
@@ -428,6 +442,8 @@ def target_axes(step: dict, state: LoopState) -> dict:
         out["catheter_insertion_mm"] = max(
             out["catheter_insertion_mm"] + state.insertion_offset_mm + state.catheter_lead_mm,
             state.catheter_floor_mm)
+    if np.isfinite(state.catheter_parked_mm):
+        out["catheter_insertion_mm"] = state.catheter_parked_mm
     out["guidewire_rotation_deg"] += state.roll_offset_deg
     if state.catheter_follows:
         out["catheter_rotation_deg"] += state.roll_offset_deg
@@ -504,6 +520,7 @@ class NavigationLoop:
         # step indices belong to a plan: no step of this one has had its tip in the route
         # yet, and its roll search starts afresh
         self.state.good_step, self.state.trouble_step, self.state.retries = -1, -1, 0
+        self.state.catheter_parked_mm = float("nan")
         self.points = node_centres(plan)
         self.contacts = node_points(plan)
         self.steps = plan_steps(plan)
@@ -517,7 +534,9 @@ class NavigationLoop:
         return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections,
                 "step_corrections": st.step_corrections, "looks": st.looks,
                 "blind_steps": st.blind_steps, "lost_at_edge": st.lost_at_edge,
-                "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm}
+                "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm,
+                "catheter_follows": st.catheter_follows,
+                "catheter_parked_mm": st.catheter_parked_mm}
 
     def _emit(self, kind: str, **data) -> None:
         self.sink({"type": kind, "t": self.clock(), **data})
@@ -658,6 +677,9 @@ class NavigationLoop:
                 st.step_corrections = 0
             elif dec.kind == "look":
                 self._look(axes)  # the next pass sends the same step, turned
+            elif dec.kind == "park":  # from this step on the wire alone goes on
+                st.catheter_parked_mm = (st.last_axes or axes)["catheter_insertion_mm"]
+                self._emit("park", catheter_insertion_mm=st.catheter_parked_mm)
             elif dec.kind == "retry":
                 st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
                 self._retry(axes)
@@ -690,9 +712,9 @@ class NavigationLoop:
     def _stall_window(self, obs: Observation, dec: Decision, k: int) -> None:
         """The window over which fed wire is compared with the tip's advance (stall_mm): it
         restarts wherever the tip is seen on schedule or has skipped ahead, and closes on a
-        retry, replan or look (reopened at the next tip seen)."""
+        retry, replan, look or park (reopened at the next tip seen)."""
         st = self.state
-        if dec.kind in ("retry", "replan", "look"):
+        if dec.kind in ("retry", "replan", "look", "park"):
             st.window_arc_mm, st.feed_mm = float("nan"), 0.0
             return
         on_time = dec.kind == "continue" and abs(dec.shortfall_mm) <= self.limits.correct_mm
@@ -735,6 +757,7 @@ class NavigationLoop:
         after each: the first roll whose tip stays in the route past the trouble step is kept
         (the retries count restarts there)."""
         st, lim = self.state, self.limits
+        st.catheter_parked_mm = float("nan")  # both tools are pulled back: it follows again
         if st.retries == 0:
             st.search_base_deg = st.roll_offset_deg
         st.trouble_step = max(st.trouble_step, st.step)

@@ -182,7 +182,8 @@ def test_a_replan_must_keep_its_route_in_the_view(classic):
     centre = classic.vertices.mean(axis=0)
     assert A.route_in_view(carm, reg, [centre, centre + [0, 0, 10.0]])
     assert not A.route_in_view(carm, reg, [centre, centre + [0, 0, 1000.0]])
-    refused = A.make_plan(classic, "LCCA", 0, attempts=2, accept=lambda p: False)
+    refused = A.make_plan(classic, "LCCA", 0, attempts=2, more_attempts=0,
+                          accept=lambda p: False)
     assert not refused.success and "acceptance" in refused.reason
     assert all(t.get("accepted") is False for t in refused.stats["feasibility"] if "accepted" in t)
 
@@ -303,3 +304,16 @@ def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_
     else:
         assert second.found and second.meta["tip_from"] == "catheter_end"
         assert np.linalg.norm(second.tip_px - [600, 500]) < 8.0
+
+
+def test_when_none_of_the_first_seeds_stays_in_the_lumen_more_are_tried():
+    """Bovine RCCA seed 32: its first 4 seeds all leave the lumen by 1.06-7.0 mm (no run
+    before); the 5th stays within 0.35 mm. Replans (more_attempts=0) stop at their seeds."""
+    bovine = load("bovine")
+    p = A.make_plan(bovine, "RCCA", 32)
+    tried = p.stats["feasibility"]
+    assert p.success and len(tried) == A.PLAN_ATTEMPTS + 1
+    assert all(t["excursion_mm"] > A.MAX_EXCURSION_MM for t in tried[:-1])
+    assert tried[-1]["excursion_mm"] <= A.MAX_EXCURSION_MM
+    q = A.make_plan(bovine, "RCCA", 32, more_attempts=0)
+    assert not q.success and len(q.stats["feasibility"]) == A.PLAN_ATTEMPTS
