@@ -308,7 +308,7 @@ def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_
 
 def test_when_none_of_the_first_seeds_stays_in_the_lumen_more_are_tried():
     """Bovine RCCA seed 32: its first 4 seeds all leave the lumen by 1.06-7.0 mm (no run
-    before); the 5th stays within 0.35 mm. Replans (more_attempts=0) stop at their seeds."""
+    before); the 5th stays within 0.34 mm. Replans (more_attempts=0) stop at their seeds."""
     bovine = load("bovine")
     p = A.make_plan(bovine, "RCCA", 32)
     tried = p.stats["feasibility"]
