@@ -392,12 +392,13 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                                 lag_mm=short)
             return Decision("hold", k, f"{why}, {state.replans} replans done", dev, short,
                             stop=DEVIATION, lag_mm=short)
-        to_end = (tip_arc_mm(path_px, len(path_px) - 1, 0.0, mm_per_px) - arc_mm
-                  if path_px is not None else float("inf"))
-        if state.catheter_follows and not np.isfinite(state.catheter_parked_mm) and (
-                to_end <= limits.park_within_mm):
-            return Decision("park", k, f"{stall}, {to_end:.1f} mm before the route's end: the "
-                            "catheter stays, the wire alone goes on", dev, short, lag_mm=short)
+        if state.catheter_follows and not np.isfinite(state.catheter_parked_mm):
+            # a stall needs the tip's place along the projected route: path_px is given
+            to_end = tip_arc_mm(path_px, len(path_px) - 1, 0.0, mm_per_px) - arc_mm
+            if to_end <= limits.park_within_mm:
+                return Decision("park", k, f"{stall}, {to_end:.1f} mm before the route's end: "
+                                "the catheter stays, the wire alone goes on", dev, short,
+                                lag_mm=short)
         return Decision("retry", k, f"{stall}: retract and rotate (attempt {state.retries + 1}"
                         f" of {limits.max_retries})", dev, short, lag_mm=short, stall_mm=buckled)
     # a tip ahead is never pulled back (that loses the gained route): when it has passed
