@@ -660,7 +660,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                    "landmark_pixels": {k: list(map(float, v)) for k, v in pixels.items()},
                    "configuration": config, "plan": exec_plan}
         if cfg.record is not None:
-            writer = RecordingWriter(cfg.record, session)
+            writer = RecordingWriter(cfg.record, session, anatomy=anatomy)
         rrd = cfg.rrd if cfg.rrd is not None else (
             writer.rrd_path if writer is not None else None)
         if rrd is not None or cfg.connect:

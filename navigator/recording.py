@@ -8,6 +8,11 @@ Layout (format "navigator-recording", version 1)::
       frames.jsonl        one line per frame whose PNG is complete: {"index", "t", "path", ...}
       frames/000000.png   lossless frames (8- or 16-bit grey or 8-bit BGR), one per frame
       run.rrd             the rerun log of the run (written by navigator.viz.RunLogger)
+      anatomy.npz         the exact mesh the run was made on (float64 vertices, faces, cap
+                          flags, landmarks), written before session.json: replay and
+                          what-ifs load it, so a recording does not depend on a phantom
+                          being rebuilt bit for bit (its build differs between machines)
+                          or on a mesh file staying where it was
 
 Crash safety (kill -9): a PNG is encoded to `frames/.NNNNNN.png.tmp` and renamed with
 os.replace, then its line goes to frames.jsonl, so every frame listed or present under its
@@ -51,6 +56,7 @@ EVENTS_FILE = "events.jsonl"
 FRAMES_INDEX = "frames.jsonl"
 FRAMES_DIR = "frames"
 RRD_FILE = "run.rrd"
+ANATOMY_FILE = "anatomy.npz"
 FRAME_SUFFIXES = (".png", ".tif", ".tiff")
 
 
@@ -180,16 +186,57 @@ def check_anatomy(session: dict, anatomy: Any) -> None:
         raise InputError(
             f"anatomy {ref.get('spec')!r} does not match the recording: mesh SHA-256 {got[:12]} "
             f"!= recorded {want[:12]} ({ref.get('n_faces')} faces recorded, "
-            f"{len(anatomy.faces)} loaded); load it with the recorded spec/faces")
+            f"{len(anatomy.faces)} loaded); load it with the recorded spec/faces (a phantom "
+            "rebuilt on another machine or with other library versions differs; recordings "
+            f"that carry their mesh ({ANATOMY_FILE}) do not depend on that)")
 
 
-def recorded_anatomy(session: dict):
-    """The anatomy a recording was made on, reloaded from its session's reference (spec,
-    faces) and checked against the recorded hash (`check_anatomy`)."""
+def write_anatomy(directory: Path, anatomy: Any) -> str:
+    """Write the exact mesh and its landmarks to `directory`/`ANATOMY_FILE` (temp file,
+    fsync, os.replace: never half written); its path relative to `directory`."""
+    arrays = {"vertices": anatomy.vertices, "faces": anatomy.faces,
+              "cap_faces": anatomy.cap_faces, "name": np.str_(getattr(anatomy, "name", "")),
+              "source": np.str_(getattr(anatomy, "source", "")),
+              **{f"landmark:{k}": v for k, v in anatomy.landmarks.items()}}
+    path = directory / ANATOMY_FILE
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(directory)
+    return ANATOMY_FILE
+
+
+def read_anatomy(path: Path):
+    """The Anatomy `write_anatomy` wrote to `path`."""
+    import zipfile
+
+    from navigator.anatomy.model import Anatomy
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            marks = {k.split(":", 1)[1]: z[k] for k in z.files if k.startswith("landmark:")}
+            return Anatomy(z["vertices"], z["faces"], marks, z["cap_faces"], str(z["name"]),
+                           str(z["source"]))
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        raise InputError(f"{path}: not a readable recorded anatomy ({err}); delete it to "
+                         "reload the anatomy from the session's spec instead") from None
+
+
+def recorded_anatomy(session: dict, directory: str | Path | None = None):
+    """The anatomy a recording was made on: its own copy (`ANATOMY_FILE`, named in the
+    session's anatomy entry) when `directory` holds one, else reloaded from the session's
+    reference (spec, faces); either way checked against the recorded hash."""
     from navigator.anatomy import load
 
     ref = session["anatomy"]
-    anatomy = load(ref.get("spec") or ref.get("name"), faces=ref.get("faces"))
+    copy = Path(directory) / ref["file"] if directory is not None and ref.get("file") else None
+    if copy is not None and copy.exists():
+        anatomy = read_anatomy(copy)
+    else:
+        anatomy = load(ref.get("spec") or ref.get("name"), faces=ref.get("faces"))
     check_anatomy(session, anatomy)
     return anatomy
 
@@ -267,11 +314,12 @@ class RecordingWriter:
     `write_frame` queues the PNG encode to a background thread (PNG of 1024x1024 costs
     ~50 ms) when `background` is true, so the loop only pays a copy; `close()` drains it.
     `fsync`: "frame" (default: events + frames fsync'ed by the writer thread after each
-    frame), "line" (each event line fsync'ed; ~4 ms per line here) or "none".
+    frame), "line" (each event line fsync'ed; ~4 ms per line here) or "none". `anatomy`:
+    the mesh to keep with the recording (`write_anatomy`), before session.json is written.
     """
 
     def __init__(self, directory: str | Path, session: dict | None = None, *,
-                 background: bool = True, fsync: str = "frame", png_compression: int = 1,
+                 anatomy: Any = None, background: bool = True, fsync: str = "frame", png_compression: int = 1,
                  max_queue: int = 64, overwrite: bool = False) -> None:
         if fsync not in ("frame", "line", "none"):
             raise ValueError(f"fsync must be 'frame', 'line' or 'none', not {fsync!r}")
@@ -291,6 +339,8 @@ class RecordingWriter:
         self.session: dict = {"format": FORMAT, "version": VERSION,
                               "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         self.session.update(jsonable(session or {}))
+        if anatomy is not None:  # session["anatomy"] (anatomy_reference) learns where it is
+            self.session.setdefault("anatomy", {})["file"] = write_anatomy(self.dir, anatomy)
         write_json_atomic(self.dir / SESSION_FILE, self.session)
         self._events = open(self.dir / EVENTS_FILE, "a", encoding="utf-8")
         self._frames = open(self.dir / FRAMES_INDEX, "a", encoding="utf-8")

@@ -52,7 +52,7 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
         if key not in s:
             raise InputError(f"{rec.dir}/session.json has no {key!r}; replay needs a recording "
                              "written by `navigator run` or `navigator demo`")
-    anatomy = recorded_anatomy(s)
+    anatomy = recorded_anatomy(s, rec.dir)
     carm = CArm(**s["calibration"]["carm"])
     r = s["registration"]
     registration = Registration(np.asarray(r["R"], float), np.asarray(r["t_mm"], float))

@@ -44,8 +44,23 @@ def test_node_radii_match_local_radius_on_a_tube_and_the_phantom(classic):
     assert np.nanmax(np.abs(got - ref)) < 1.5
 
 
-def test_plan_leaving_the_lumen_is_replaced_by_a_feasible_one(classic):
-    """Seed 0's classic RCCA plan launches 13.6 mm through tissue: another seed is used."""
+def _leaving_first(monkeypatch, n: int, by_mm: float = 13.6) -> None:
+    """The first `n` plans that make_plan measures leave the lumen by `by_mm` (which seeds
+    leave it on a phantom depends on the machine: its mesh and the RRT's floats differ)."""
+    real, calls = A.path_excursion_mm, []
+
+    def excursion(anatomy, points):
+        calls.append(1)
+        ex = real(anatomy, points)
+        return np.maximum(ex, by_mm) if len(calls) <= n else ex
+
+    monkeypatch.setattr(A, "path_excursion_mm", excursion)
+
+
+def test_plan_leaving_the_lumen_is_replaced_by_a_feasible_one(classic, monkeypatch):
+    """A first seed whose plan launches 13.6 mm through tissue (as classic RCCA seed 0's did
+    on the machine of 2026-12-12) is not kept: another seed's, inside the lumen, is."""
+    _leaving_first(monkeypatch, 1)
     p = A.make_plan(classic, "RCCA", 0)
     tried = p.stats["feasibility"]
     assert tried[0]["seed"] == 0 and tried[0]["excursion_mm"] > A.MAX_EXCURSION_MM
@@ -61,7 +76,7 @@ def test_only_the_kept_plan_gets_robot_steps(classic, monkeypatch):
     calls = []
     real = kinematics.plan_steps
     monkeypatch.setattr(kinematics, "plan_steps", lambda nodes: calls.append(1) or real(nodes))
-    p = A.make_plan(classic, "RCCA", 0)  # seed 0 is tried and refused (test above)
+    p = A.make_plan(classic, "RCCA", 0)  # all PLAN_ATTEMPTS seeds are tried
     assert len(p.stats["feasibility"]) >= 2 and calls == [1]
     assert list(p.steps) == real(p.nodes) and len(p.steps) == len(p.nodes) - 1
 
@@ -306,14 +321,17 @@ def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_
         assert np.linalg.norm(second.tip_px - [600, 500]) < 8.0
 
 
-def test_when_none_of_the_first_seeds_stays_in_the_lumen_more_are_tried():
-    """Bovine RCCA seed 32: its first 4 seeds all leave the lumen by 1.06-7.0 mm (no run
-    before); the 5th stays within 0.34 mm. Replans (more_attempts=0) stop at their seeds."""
+def test_when_none_of_the_first_seeds_stays_in_the_lumen_more_are_tried(monkeypatch):
+    """None of the first 4 seeds stays in the lumen (as bovine RCCA seed 32's did on the
+    machine of 2026-12-12): more are tried until one does, and it is kept. Replans
+    (more_attempts=0) stop at their seeds."""
     bovine = load("bovine")
+    _leaving_first(monkeypatch, A.PLAN_ATTEMPTS, by_mm=1.06)
     p = A.make_plan(bovine, "RCCA", 32)
     tried = p.stats["feasibility"]
-    assert p.success and len(tried) == A.PLAN_ATTEMPTS + 1
-    assert all(t["excursion_mm"] > A.MAX_EXCURSION_MM for t in tried[:-1])
-    assert tried[-1]["excursion_mm"] <= A.MAX_EXCURSION_MM
+    assert p.success and len(tried) > A.PLAN_ATTEMPTS
+    assert all(t["excursion_mm"] > A.MAX_EXCURSION_MM for t in tried[:-1] if "excursion_mm" in t)
+    assert tried[-1]["excursion_mm"] <= A.MAX_EXCURSION_MM and p.seed == tried[-1]["seed"]
+    _leaving_first(monkeypatch, A.PLAN_ATTEMPTS, by_mm=1.06)
     q = A.make_plan(bovine, "RCCA", 32, more_attempts=0)
     assert not q.success and len(q.stats["feasibility"]) == A.PLAN_ATTEMPTS

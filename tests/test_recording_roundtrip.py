@@ -144,6 +144,52 @@ def test_anatomy_hash_detects_a_different_mesh(tmp_path):
         check_anatomy({"anatomy": ref}, _Anat(v2, f))
 
 
+def _tetra_anatomy():
+    from navigator.anatomy.model import Anatomy
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 30.0 + 0.1 / 3
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    return Anatomy(v, f, {"start": [[1.0, 1.0, 1.0]], "RCCA": [[2.0, 2.0, 2.0], [3, 3, 3]]},
+                   np.array([False, False, True, False]), "tetra", "test:tetra")
+
+
+def test_a_recording_keeps_its_exact_mesh_and_replay_loads_that_copy(tmp_path):
+    """The phantom named in the session (classic) is not the recorded mesh: the copy wins,
+    bit for bit, with its caps, landmarks, name and source."""
+    from navigator.recording import recorded_anatomy
+
+    a = _tetra_anatomy()
+    with RecordingWriter(tmp_path / "r", {"anatomy": anatomy_reference(a, spec="classic")},
+                         anatomy=a) as w:
+        w.write_frame(0, 0.0, _img8(0))
+    rec = Recording.open(tmp_path / "r")
+    assert rec.session["anatomy"]["file"] == "anatomy.npz"
+    b = recorded_anatomy(rec.session, rec.dir)
+    assert b.vertices.tobytes() == a.vertices.tobytes()
+    np.testing.assert_array_equal(b.faces, a.faces)
+    np.testing.assert_array_equal(b.cap_faces, a.cap_faces)
+    assert {k: v.tolist() for k, v in b.landmarks.items()} == {
+        k: v.tolist() for k, v in a.landmarks.items()}
+    assert (b.name, b.source) == ("tetra", "test:tetra")
+    assert not list((tmp_path / "r").glob(".*.tmp"))
+
+
+def test_a_damaged_or_missing_mesh_copy_is_reported_or_falls_back_to_the_spec(tmp_path):
+    from navigator.recording import recorded_anatomy
+
+    a = _tetra_anatomy()
+    with RecordingWriter(tmp_path / "r", {"anatomy": anatomy_reference(a, spec="classic")},
+                         anatomy=a):
+        pass
+    rec = Recording.open(tmp_path / "r")
+    (rec.dir / "anatomy.npz").write_bytes(b"PK\x03\x04 torn")
+    with pytest.raises(InputError, match="anatomy.npz: not a readable recorded anatomy"):
+        recorded_anatomy(rec.session, rec.dir)
+    (rec.dir / "anatomy.npz").unlink()  # without it: the spec, checked against the hash
+    with pytest.raises(InputError, match="does not match the recording"):
+        recorded_anatomy(rec.session, rec.dir)
+
+
 def test_frame_listed_nowhere_but_present_under_its_final_name_is_still_read(tmp_path):
     with RecordingWriter(tmp_path / "r", {}) as w:
         w.write_frame(0, 0.0, _img8(0))

@@ -49,7 +49,7 @@ def replay_mechanics(recording: str | Path, until=None):
         raise InputError(f"{rec.dir}: not a recording of the digital twin (--source sim); "
                          "only a twin's mechanics can be replayed")
     plan = s["plan"]
-    anatomy = recorded_anatomy(s)
+    anatomy = recorded_anatomy(s, rec.dir)
     start = np.asarray(plan["start_point"], float)
     pre = float(np.linalg.norm(np.asarray(plan["nodes"][0]["point"], float) - start))
     decimals = load_config().decimals
