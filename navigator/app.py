@@ -19,7 +19,8 @@ from navigator.loop import LoopLimits, NavigationLoop, Outcome, node_points
 from navigator.twin.rig import TwinSettings, truth_json
 
 OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm=math.inf,
-                       tip_lost_s=math.inf, no_frame_s=math.inf, max_blind_steps=10**9)
+                       tip_lost_s=math.inf, no_frame_s=math.inf, max_blind_steps=10**9,
+                       wrong_branch_mm=math.inf)
 
 
 REPLAN_BUDGET_S = 0.030  # the planner's share of the 50 ms replanning budget

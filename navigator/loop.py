@@ -102,6 +102,11 @@ class LoopLimits:
                                    # the projected route): the following catheter stays
                                    # where it is and the wire alone goes on (the two pushed
                                    # together buckle in the arch)
+    wrong_branch_mm: float = 1.0   # a back-projected tip in a wrong branch (an avoid region)
+                                   # this far outside the route's 3D corridor (vessel radius
+                                   # + lumen_margin_mm) is off the route, though its image
+                                   # may lie in the route's corridor (branches sharing an
+                                   # ostium overlap in one view): retract and rotate
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
                                    # a following catheter (a wire pulled back into it by the
                                    # retractions can be neither seen nor steered)
@@ -321,10 +326,21 @@ def corridor_excess_mm(tip_px: np.ndarray, path_px: np.ndarray, radii_mm: np.nda
     return float(d[i] - tol[i]), float(d[i]), float(tol[i])
 
 
+def wrong_branch_excess_mm(tip_mm, in_wrong_branch: Callable, centres: np.ndarray,
+                           radii_mm: np.ndarray, limits: LoopLimits) -> float:
+    """mm the back-projected tip (3,) lies outside the route's 3D corridor (`centres` (N,3),
+    `radii_mm` (N,): `corridor_excess_mm` in the world) when `in_wrong_branch(tip_mm)`;
+    nan when it is not in a wrong branch or has no 3D estimate."""
+    if tip_mm is None or not in_wrong_branch(np.asarray(tip_mm, float)):
+        return float("nan")
+    return corridor_excess_mm(tip_mm, centres, radii_mm, 1.0, limits)[0]
+
+
 def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            points: np.ndarray, k: int, mm_per_px: float, limits: LoopLimits,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
-           path_px: np.ndarray | None = None, radius_mm: float | np.ndarray = 0.0) -> Decision:
+           path_px: np.ndarray | None = None, radius_mm: float | np.ndarray = 0.0,
+           wrong_branch_mm: float = float("nan")) -> Decision:
     """The loop's decision after executing the step that should bring the tip to node k.
 
     "In the right vessel" is judged in the image against the corridor of the whole planned
@@ -333,7 +349,9 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     hug one wall while the tools may ride the opposite one, and a plan may wander back over
     itself. A tip in the corridor but behind or ahead of node k by more than correct_mm along
     the path is corrected by insertion; a tip outside the corridor is retried (retract and
-    rotate) and then replanned; one more than max_deviation_mm outside the corridor holds."""
+    rotate) and then replanned; one more than max_deviation_mm outside the corridor holds.
+    So is a tip whose back-projection lies in a wrong branch, `wrong_branch_mm` outside the
+    route's 3D corridor (`wrong_branch_excess_mm`), though its image is in the corridor."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
@@ -369,16 +387,17 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         return Decision("hold", k, f"tip {excess:.2f} mm outside the route's corridor (limit "
                         f"{limits.max_deviation_mm} mm; {dev:.2f} mm from node {k})",
                         dev, short, stop=DEVIATION)
-    if excess > 0:
+    if excess > 0 or wrong_branch_mm > limits.wrong_branch_mm:
+        where = (f"tip {side:.2f} mm beside the route (corridor {tol:.1f} mm)" if excess > 0
+                 else f"tip in a wrong branch, {wrong_branch_mm:.1f} mm outside the route's "
+                 "3D corridor")
         if state.retries < limits.max_retries:
-            return Decision("retry", k, f"tip {side:.2f} mm beside the route (corridor "
-                            f"{tol:.1f} mm): retract and rotate "
+            return Decision("retry", k, f"{where}: retract and rotate "
                             f"(attempt {state.retries + 1} of {limits.max_retries})", dev, short)
         if state.replans >= limits.max_replans:
-            return Decision("hold", k, f"tip {side:.2f} mm beside the route after "
-                            f"{state.replans} replans", dev, short, stop=DEVIATION)
-        return Decision("replan", k, f"tip {side:.2f} mm beside the route (corridor "
-                        f"{tol:.1f} mm)", dev, short)
+            return Decision("hold", k, f"{where} after {state.replans} replans", dev, short,
+                            stop=DEVIATION)
+        return Decision("replan", k, where, dev, short)
     arc_mm = tip_arc_mm(path_px, k, short, mm_per_px) if path_px is not None else float("nan")
     buckled = state.feed_mm - (arc_mm - state.window_arc_mm)  # nan: no window open
     if buckled > limits.stall_mm and short > limits.correct_mm:
@@ -640,15 +659,17 @@ class NavigationLoop:
                 return obs, dec
             st.blind_steps = 0
             at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
+            wrong = (wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
+                                            self.radii, lim) if obs.found else float("nan"))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
                          self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
-                         self.points_px, self.radii)
+                         self.points_px, self.radii, wrong)
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
                        tip_mm=None if obs.tip_mm is None else list(map(float, obs.tip_mm)),
                        expected_px=list(map(float, self.points_px[k])), state=self._counters(),
-                       radius_mm=float(self.radii[k]),
+                       radius_mm=float(self.radii[k]), wrong_branch_mm=wrong,
                        clock={"now": now, "last_seen": st.last_seen, "last_frame": st.last_frame})
             # without a lost-tip limit (the open loop) nothing waits for the tip to reappear
             if obs.found or dec.kind != "continue" or not np.isfinite(lim.tip_lost_s):
@@ -802,8 +823,8 @@ class NavigationLoop:
     def _retract_into_route(self, back: dict, leave_branch: bool = False) -> dict:
         """Keep pulling both tools back by `retract_step_mm` while the observed tip is still
         outside the route's corridor (a tip left in a wrong branch's ostium turns into it
-        again), or with `leave_branch` (replanning: no route starts there) in a wrong
-        branch, at most `retract_max_mm` more; stops at the start or when the tip is not
+        again) or deep in a wrong branch (`wrong_branch_excess_mm`), or with `leave_branch`
+        (replanning: no route starts there) anywhere in a wrong branch, at most `retract_max_mm` more; stops at the start or when the tip is not
         seen. Every look is logged ("retract_check") with its inputs."""
         st, lim = self.state, self.limits
         extra = 0.0
@@ -813,7 +834,12 @@ class NavigationLoop:
                 break
             excess, _side, tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
                                                    self.mm_per_px, lim)
-            wrong = leave_branch and obs.tip_mm is not None and self.in_wrong_branch(obs.tip_mm)
+            if leave_branch:
+                wrong = obs.tip_mm is not None and bool(self.in_wrong_branch(obs.tip_mm))
+            else:  # deep in a wrong branch, its image may still lie in the corridor
+                wrong = bool(wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch,
+                                                    self.points, self.radii, lim)
+                             > lim.wrong_branch_mm)
             self._emit("retract_check", frame_index=obs.frame_index,
                        tip_px=list(map(float, obs.tip_px)), excess_mm=excess,
                        corridor_mm=tol, extra_mm=extra, wrong_branch=wrong)

@@ -16,12 +16,15 @@ from navigator.loop import (
     decide_blind,
     node_centres,
     node_radii_of,
+    wrong_branch_excess_mm,
 )
 
 
 def _limits(session: dict) -> LoopLimits:
     raw = dict((session.get("configuration") or {}).get("limits") or {})
     raw = {k: (math.inf if v is None else v) for k, v in raw.items()}
+    if raw:  # recorded before a limit existed: its rule was not applied then
+        raw.setdefault("wrong_branch_mm", math.inf)
     return LoopLimits(**raw) if raw else LoopLimits()
 
 
@@ -39,7 +42,7 @@ def recorded_motion(frame) -> bool:
 
 def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None = None) -> dict:
     """{"decisions", "agree", "differences": [...]} for a recording made by `run`/`demo`."""
-    from navigator.app import goal_checker
+    from navigator.app import goal_checker, wrong_branch_checker
     from navigator.imaging.carm import CArm
     from navigator.perception import Perception
     from navigator.recording import Recording, recorded_anatomy
@@ -67,6 +70,7 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
     logger = RunLogger(rrd) if rrd is not None else None
     mmpp = float(carm.mm_per_px_at_isocentre)
     at_goal = goal_checker(anatomy, s.get("target", "RCCA"), registration, carm)
+    in_wrong_branch = wrong_branch_checker(anatomy, s.get("target", "RCCA"))
     perception = Perception(rec.source(realtime), carm, registration, anatomy,
                             motion_of=recorded_motion)
     state = LoopState()
@@ -104,9 +108,13 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 if clk:  # the loop's own clock readings: the timers replay exactly
                     now, state.last_seen, state.last_frame = (clk["now"], clk["last_seen"],
                                                               clk["last_frame"])
+                r_k = float(ev.get("radius_mm", 0.0)) if radii is None else radii
+                wrong = (wrong_branch_excess_mm(obs.tip_mm, in_wrong_branch, pts,
+                                                np.broadcast_to(r_k, (len(pts),)), limits)
+                         if obs.found else float("nan"))
                 got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
-                             goal, k == len(pts) - 1, registration.project(carm, pts),
-                             float(ev.get("radius_mm", 0.0)) if radii is None else radii)
+                             goal, k == len(pts) - 1, registration.project(carm, pts), r_k,
+                             wrong)
             if got.kind == want["kind"]:
                 agree += 1
             else:

@@ -730,3 +730,85 @@ def test_a_tip_lost_at_the_image_border_is_retracted_not_turned_in_place():
     assert out.stop == L.GOAL
     assert "retry" in kinds and "look" not in kinds
     assert any("image border" in d["reason"] for d in out.decisions if d["kind"] == "retry")
+
+
+def test_a_tip_in_a_wrong_branch_is_off_the_route_though_its_image_is_in_the_corridor():
+    """Branches sharing an ostium overlap in one view: the back-projected tip's 3D excess
+    (`wrong_branch_mm`) makes it a retry, then a replan, then a hold, like a tip beside
+    the route in the image; below the limit (or not in a wrong branch: nan) it goes on."""
+    lim = L.LoopLimits(wrong_branch_mm=1.0)
+    pts = np.array([[0, 0, 0], [0, 0, 4.0]])
+    tip = np.array([0.0, 6.0, 4.0])  # 6 mm off along the beam: on the node in the image
+    obs = L.Observation(0.0, True, project(tip)[0], tip, 0, 0.0)
+
+    def kind(st, wrong):
+        d = L.decide(obs, project(pts[1])[0], pts[1], pts, 1, MM_PER_PX, lim, st, 0.0, False,
+                     False, project(pts), 1.0, wrong)
+        return d.kind, d.reason, d.stop
+
+    st = L.LoopState()
+    assert kind(st, float("nan"))[0] == kind(st, 0.9)[0] == "continue"
+    k, why, _ = kind(st, 1.5)
+    assert k == "retry" and "wrong branch, 1.5 mm outside the route's 3D corridor" in why
+    st.retries = lim.max_retries
+    assert kind(st, 1.5)[0] == "replan"
+    st.replans = lim.max_replans
+    assert kind(st, 1.5)[0::2] == ("hold", L.DEVIATION)
+
+
+def test_wrong_branch_excess_is_measured_from_the_routes_3d_corridor_only_in_a_wrong_branch():
+    lim = L.LoopLimits(lumen_margin_mm=2.0, radius_fraction=1.0)
+    centres = np.array([[0, 0, 0], [0, 0, 10.0], [0, 0, 20.0]])
+    radii = np.array([3.0, 3.0, 5.0])
+
+    def in_branch(p):
+        return p[1] > 1.0
+
+    assert L.wrong_branch_excess_mm([0, 8.0, 5.0], in_branch, centres, radii, lim) == \
+        pytest.approx(8.0 - 5.0)
+    assert L.wrong_branch_excess_mm([0, 8.0, 15.0], in_branch, centres, radii, lim) == \
+        pytest.approx(8.0 - 6.0)  # radius 4 mm halfway between 3 and 5
+    assert np.isnan(L.wrong_branch_excess_mm([8.0, 0, 5.0], in_branch, centres, radii, lim))
+    assert np.isnan(L.wrong_branch_excess_mm(None, in_branch, centres, radii, lim))
+
+
+def test_a_tip_gone_deep_into_a_branch_along_the_beam_is_pulled_out_of_it_and_rerolled():
+    """Past z = 6 mm the tip turns into a branch along the beam (y) unless the wire is
+    rolled by -45 deg: the image shows it on the route, the back-projection in the branch.
+    A hooked tip stays in the branch until pulled back to z = 2 mm. Each retry pulls back
+    until the tip has left the branch, then tries the next roll."""
+    clock, robot = Clock(), RollRobot()
+
+    class BranchAlongTheBeam(TipFollowsInsertion):
+        inside = False
+
+        def observe(self, after):
+            o = super().observe(after)
+            if robot.insertion > 6.0 and abs(robot.rotation + 45.0) > 1e-6:
+                self.inside = True
+            elif robot.insertion <= 2.0:
+                self.inside = False
+            if not o.found or not self.inside:
+                return o
+            tip = o.tip_mm + [0.0, 6.0, 0.0]
+            return L.Observation(o.timestamp, True, project(tip)[0], tip, o.frame_index,
+                                 o.arrival)
+
+    def in_branch(p):
+        return p[1] > 2.0
+
+    out = make_loop(robot, BranchAlongTheBeam(robot, clock), clock, in_wrong_branch=in_branch,
+                    plan=straight_plan(n=6), retract_mm=1.0, retract_step_mm=2.0).run()
+    assert out.stop == L.GOAL
+    turns = [m for m in robot.moves if "-turn-" in m[0] and "-part" not in m[0]]
+    want = list(L.RETRY_ROLLS_DEG[:L.RETRY_ROLLS_DEG.index(-45.0) + 1])
+    assert [t[1].guidewire_rotation_deg for t in turns] == pytest.approx(want)
+    # pulled back 1 mm behind the last good node (still in the branch), then on out of it
+    assert sum("-back2-" in m[0] for m in robot.moves) == len(turns)
+    for t in turns:  # turned only out of the branch
+        assert t[1].guidewire_insertion_mm <= 2.0
+    # without the 3D check the loop takes the branch for the route and never gets there
+    clock, robot = Clock(), RollRobot()
+    out = make_loop(robot, BranchAlongTheBeam(robot, clock), clock,
+                    plan=straight_plan(n=6), retract_mm=1.0, retract_step_mm=2.0).run()
+    assert out.stop != L.GOAL

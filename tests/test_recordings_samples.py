@@ -27,3 +27,16 @@ def test_sample_recording_analyses_and_replays_to_the_same_decisions(sample, tmp
     assert out.summary["pooled"]["recordings"] == 1
     rep = replay(sample)
     assert rep["decisions"] > 0 and rep["differences"] == []
+
+
+def test_a_recording_made_before_a_rule_existed_replays_with_that_rule_off():
+    """Limits a recording's configuration does not name were not applied when it was made."""
+    import math
+
+    from navigator.loop import LoopLimits
+    from navigator.replay import _limits
+
+    old = _limits({"configuration": {"limits": {"correct_mm": 2.5, "tip_lost_s": None}}})
+    assert old.wrong_branch_mm == math.inf and old.correct_mm == 2.5
+    assert old.tip_lost_s == math.inf
+    assert _limits({}).wrong_branch_mm == LoopLimits().wrong_branch_mm
