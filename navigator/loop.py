@@ -16,10 +16,12 @@ What the tip is compared with (all in the image, mm at the isocentre):
   corrected by inserting more (once per step, up to final_corrections at the last step);
   ahead by more than skip_mm, the remaining steps resume from the node it has reached
   (skip); it is never pulled back for being ahead.
-Leaving the corridor starts a closed-loop roll search (retry): both tools are pulled back
-behind the last step that was in the corridor, then further until the tip is seen back in
-it, turned by the next RETRY_ROLLS_DEG offset (nearest first), and advanced step by step;
-after max_retries the loop replans from the observed tip (from back in the route when no
+Leaving the corridor starts a closed-loop roll search (retry), and so does a tip whose
+back-projection lies in a wrong branch, wrong_branch_mm outside the route's 3D corridor
+(its image may still lie in the corridor): both tools are pulled back behind the last step
+that was in the corridor, then further until the tip is seen back in it (and out of the
+branch), turned by the next RETRY_ROLLS_DEG offset (nearest first), and advanced step by
+step; after max_retries the loop replans from the observed tip (from back in the route when no
 route leaves from the tip; when none does there either, the roll search starts over from a
 turned base, up to max_replans). From the fifth retry on, the following catheter comes
 CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the wire fed
@@ -824,8 +826,9 @@ class NavigationLoop:
         """Keep pulling both tools back by `retract_step_mm` while the observed tip is still
         outside the route's corridor (a tip left in a wrong branch's ostium turns into it
         again) or deep in a wrong branch (`wrong_branch_excess_mm`), or with `leave_branch`
-        (replanning: no route starts there) anywhere in a wrong branch, at most `retract_max_mm` more; stops at the start or when the tip is not
-        seen. Every look is logged ("retract_check") with its inputs."""
+        (replanning: no route starts there) anywhere in a wrong branch, at most
+        `retract_max_mm` more; stops at the start or when the tip is not seen. Every look is
+        logged ("retract_check") with its inputs."""
         st, lim = self.state, self.limits
         extra = 0.0
         while extra < lim.retract_max_mm:

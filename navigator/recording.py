@@ -319,8 +319,9 @@ class RecordingWriter:
     """
 
     def __init__(self, directory: str | Path, session: dict | None = None, *,
-                 anatomy: Any = None, background: bool = True, fsync: str = "frame", png_compression: int = 1,
-                 max_queue: int = 64, overwrite: bool = False) -> None:
+                 anatomy: Any = None, background: bool = True, fsync: str = "frame",
+                 png_compression: int = 1, max_queue: int = 64,
+                 overwrite: bool = False) -> None:
         if fsync not in ("frame", "line", "none"):
             raise ValueError(f"fsync must be 'frame', 'line' or 'none', not {fsync!r}")
         self.dir = Path(directory)
