@@ -64,6 +64,9 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
                                   "true_tip_error_mm_max", "steps", "frames")})
     row["stage_ms"] = s["stage_ms"]
     row["ended_in"] = ended_in(anatomy, res.final_true_tip_mm)
+    depth = wrong_branch_depths_mm(anatomy, target, _true_tips(rec))
+    row["wrong_branch_depth_mm_max"] = round(float(depth.max()), 1) if depth.size else None
+    row["wrong_branch_frames_over_10mm"] = int((depth > WRONG_BRANCH_DEEP_MM).sum())
     row["tracking_error_mm_max"] = an["tracking_error_mm"].get("max")
     row["tracking_error_mm_mean"] = an["tracking_error_mm"].get("mean")
     return row
@@ -78,6 +81,36 @@ def ended_in(anatomy: str, tip_mm) -> str | None:
         return None
     name, depth = vessel_at(anatomy, tip_mm)
     return f"{name} {depth:.0f} mm"
+
+
+WRONG_BRANCH_DEEP_MM = 10.0  # a frame with the true tip this deep in a wrong branch counts
+
+
+def _true_tips(recording: Path) -> np.ndarray:
+    """(N, 3) mm: the twin's true guidewire tip in every recorded frame."""
+    from navigator.recording import Recording
+
+    tips = [(e.get("truth") or {}).get("guidewire_tip")
+            for e in Recording.open(recording).events("frame")]
+    return np.asarray([t for t in tips if t is not None], float).reshape(-1, 3)
+
+
+def wrong_branch_depths_mm(anatomy: str, target: str, tips_mm: np.ndarray) -> np.ndarray:
+    """(N,) mm: how deep each true tip (N, 3) lies past the ostium of a phantom branch
+    that is neither the target nor on its way (0 elsewhere; empty for a mesh): the wire
+    where it should not go, as `phantoms.vessel_at` places it."""
+    from navigator.anatomy.phantoms import PHANTOMS, vessel_at
+    from navigator.anatomy.regions import ON_THE_WAY
+
+    if anatomy not in PHANTOMS:
+        return np.zeros(0)
+    t = target.upper()
+    ok = {"aorta", t, *ON_THE_WAY.get(t, ())}
+    out = np.zeros(len(tips_mm))
+    for i, p in enumerate(tips_mm):
+        name, depth = vessel_at(anatomy, p)
+        out[i] = 0.0 if name in ok else depth
+    return out
 
 
 def _failures_ended_in(rows: list[dict]) -> dict:
@@ -111,6 +144,10 @@ def _agg(rows: list[dict]) -> dict:
             "replan_ms_max": stat("replan_ms_max", max),
             "commands_mean": stat("commands", np.mean),
             "failures_ended_in": _failures_ended_in(rows),
+            "wrong_branch_depth_mm_max": stat("wrong_branch_depth_mm_max", max),
+            "wrong_branch_frames_over_10mm": stat("wrong_branch_frames_over_10mm", sum),
+            "runs_over_20mm_into_a_wrong_branch": sum(
+                (r.get("wrong_branch_depth_mm_max") or 0) > 20 for r in rows),
             **{f"{k}_median": _stage(rows, k) for k in STAGES}}
 
 

@@ -143,6 +143,29 @@ def test_bench_loop_smoke_runs_one_closed_run_and_reports_stage_latency(tmp_path
     assert vessel == "aorta" and 100.0 < float(depth) < 340.0  # mm from the aortic root
     assert agg["failures_ended_in"] == {"aorta": 1}
     assert _agg([dict(row, true_success=True)])["failures_ended_in"] == {}
+    assert row["wrong_branch_depth_mm_max"] == 0.0 and row["wrong_branch_frames_over_10mm"] == 0
+
+
+def test_the_bench_counts_how_deep_and_how_long_the_wire_went_into_wrong_branches():
+    """The BCA is on the way to the RCCA, not to the LCCA; the LSA is on neither's way."""
+    from navigator.anatomy.phantoms import phantom_centerlines, vessel_at
+    from navigator.loop_bench import _agg, wrong_branch_depths_mm
+
+    cl = phantom_centerlines("classic")
+    bca, lsa = cl["BCA"][0][-1], cl["LSA"][0][-1]
+    aorta = cl["aorta"][0][len(cl["aorta"][0]) // 2]
+    tips = np.array([aorta, bca, lsa])
+    to_rcca = wrong_branch_depths_mm("classic", "rcca", tips)
+    to_lcca = wrong_branch_depths_mm("classic", "LCCA", tips)
+    assert to_rcca[0] == to_rcca[1] == 0.0 and to_rcca[2] == vessel_at("classic", lsa)[1] > 20
+    assert to_lcca[1] == vessel_at("classic", bca)[1] > 20 and to_lcca[2] == to_rcca[2]
+    assert wrong_branch_depths_mm("mesh.stl", "LCCA", tips).size == 0
+    rows = [{"wrong_branch_depth_mm_max": 25.0, "wrong_branch_frames_over_10mm": 3},
+            {"wrong_branch_depth_mm_max": 5.0, "wrong_branch_frames_over_10mm": 0}]
+    agg = _agg(rows)
+    assert agg["wrong_branch_depth_mm_max"] == 25.0
+    assert agg["wrong_branch_frames_over_10mm"] == 3
+    assert agg["runs_over_20mm_into_a_wrong_branch"] == 1
 
 
 def test_bench_loop_command_runs_the_seeds_asked_for_in_both_modes():
