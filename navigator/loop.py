@@ -331,8 +331,8 @@ def corridor_excess_mm(tip_px: np.ndarray, path_px: np.ndarray, radii_mm: np.nda
 def wrong_branch_excess_mm(tip_mm, in_wrong_branch: Callable, centres: np.ndarray,
                            radii_mm: np.ndarray, limits: LoopLimits) -> float:
     """mm the back-projected tip (3,) lies outside the route's 3D corridor (`centres` (N,3),
-    `radii_mm` (N,): `corridor_excess_mm` in the world) when `in_wrong_branch(tip_mm)`;
-    nan when it is not in a wrong branch or has no 3D estimate."""
+    `radii_mm` (N,) or one for all: `corridor_excess_mm` in the world) when
+    `in_wrong_branch(tip_mm)`; nan when it is not in a wrong branch or has no 3D estimate."""
     if tip_mm is None or not in_wrong_branch(np.asarray(tip_mm, float)):
         return float("nan")
     return corridor_excess_mm(tip_mm, centres, radii_mm, 1.0, limits)[0]

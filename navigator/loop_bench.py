@@ -84,6 +84,7 @@ def ended_in(anatomy: str, tip_mm) -> str | None:
 
 
 WRONG_BRANCH_DEEP_MM = 10.0  # a frame with the true tip this deep in a wrong branch counts
+WRONG_BRANCH_FAR_MM = 20.0   # ... and a run whose tip went this deep
 
 
 def _true_tips(recording: Path) -> np.ndarray:
@@ -147,7 +148,7 @@ def _agg(rows: list[dict]) -> dict:
             "wrong_branch_depth_mm_max": stat("wrong_branch_depth_mm_max", max),
             "wrong_branch_frames_over_10mm": stat("wrong_branch_frames_over_10mm", sum),
             "runs_over_20mm_into_a_wrong_branch": sum(
-                (r.get("wrong_branch_depth_mm_max") or 0) > 20 for r in rows),
+                (r.get("wrong_branch_depth_mm_max") or 0) > WRONG_BRANCH_FAR_MM for r in rows),
             **{f"{k}_median": _stage(rows, k) for k in STAGES}}
 
 

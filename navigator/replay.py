@@ -109,8 +109,7 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                     now, state.last_seen, state.last_frame = (clk["now"], clk["last_seen"],
                                                               clk["last_frame"])
                 r_k = float(ev.get("radius_mm", 0.0)) if radii is None else radii
-                wrong = (wrong_branch_excess_mm(obs.tip_mm, in_wrong_branch, pts,
-                                                np.broadcast_to(r_k, (len(pts),)), limits)
+                wrong = (wrong_branch_excess_mm(obs.tip_mm, in_wrong_branch, pts, r_k, limits)
                          if obs.found else float("nan"))
                 got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
                              goal, k == len(pts) - 1, registration.project(carm, pts), r_k,
