@@ -20,7 +20,7 @@ from navigator.twin.rig import TwinSettings, truth_json
 
 OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm=math.inf,
                        tip_lost_s=math.inf, no_frame_s=math.inf, max_blind_steps=10**9,
-                       wrong_branch_mm=math.inf)
+                       wrong_branch_mm=math.inf, align_mm=math.inf)
 
 
 REPLAN_BUDGET_S = 0.030  # the planner's share of the 50 ms replanning budget
@@ -82,6 +82,7 @@ class RunResult:
             "true_success": self.true_success, "true_success_faces": self.true_success_faces,
             "steps": o.steps_executed,
             "corrections": o.corrections, "replans": o.replans, "commands": o.commands,
+            "aligns": sum(d["kind"] == "align" for d in o.decisions),
             "duration_s": round(o.duration_s, 3), "frames": self.frames,
             "latency_ms_median": round(float(np.median(lat)), 2) if lat.size else None,
             "latency_ms_max": round(float(lat.max()), 2) if lat.size else None,

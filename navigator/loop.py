@@ -28,9 +28,14 @@ CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the wi
 (stall_mm) is retried the same way, its useless insertion taken back, except within
 park_within_mm of the route's end: there the following catheter stays where it is and the
 wire alone goes on (park; both pushed together buckle in the arch). At most
-max_blind_steps steps in a row run without seeing the tip. Every target is clamped to the
-start configuration before it is sent, split into moves of bounded size, and never sent
-twice in a row; move ids are unique.
+max_blind_steps steps in a row run without seeing the tip. A tip on schedule in a narrow
+vessel (radius <= align_radius_mm) but more than align_mm across the route from the step's
+planned wall contact (the paper's tracking error) is aligned: both tools are turned in
+place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
+it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
+wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
+the vessel); a retry takes that turn back before its roll search. Every target is clamped to the start configuration before it is sent, split
+into moves of bounded size, and never sent twice in a row; move ids are unique.
 """
 
 from __future__ import annotations
@@ -109,6 +114,12 @@ class LoopLimits:
                                    # + lumen_margin_mm) is off the route, though its image
                                    # may lie in the route's corridor (branches sharing an
                                    # ostium overlap in one view): retract and rotate
+    align_mm: float = 2.0          # tip this far across the route from the step's planned
+                                   # wall contact (in the image: the paper's tracking error)
+    align_radius_mm: float = 8.0   # in a vessel no wider than this radius: both tools are
+                                   # turned through ALIGN_ROLLS_DEG and kept at the roll that
+                                   # brings the tip nearest the contact (once per step)
+    max_aligns: int = 12           # alignments per run
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
                                    # a following catheter (a wire pulled back into it by the
                                    # retractions can be neither seen nor steered)
@@ -137,7 +148,7 @@ class Decision:
     """One decision of the loop and the inputs it was taken from."""
 
     kind: str                      # continue | correct | skip | retry | replan | look | park
-                                   # | goal | hold
+                                   # | align | goal | hold
     step: int
     reason: str
     deviation_mm: float = float("nan")
@@ -180,12 +191,18 @@ class LoopState:
     catheter_follows: bool = False # corrections move the catheter with the wire
     catheter_lead_mm: float = 0.0  # the catheter this much closer behind the wire (retries)
     catheter_parked_mm: float = float("nan")  # a parked catheter's insertion (nan: it follows)
+    aligns: int = 0                # roll alignments onto the planned wall so far
+    align_offset_deg: float = 0.0  # the part of roll_offset_deg the alignments turned
+    step_aligns: int = 0           # ... at the current step
 
 
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 CATHETER_LEAD_MM, LEAD_AFTER_RETRIES = 6.0, 4
+# roll offsets (deg, both tools, from the present roll) an alignment looks at, in order
+ALIGN_ROLLS_DEG = (60.0, 120.0, 180.0, 240.0, 300.0)
+ALIGN_GAIN = 0.5  # a new roll is kept only when it brings the tip at least this much nearer
 ROLL_WRAP_DEG = 540.0  # a roll offset beyond this is taken back by whole turns (the robot's
                        # rotation travel is a few turns; the tip's roll repeats every turn)
 
@@ -273,6 +290,16 @@ def lateral_px(tip_px: np.ndarray, path_px: np.ndarray) -> float:
 SHORTFALL_WINDOW = 6  # nodes either side of k searched for the tip's place along the path
 
 
+def beside_contact_mm(tip_px: np.ndarray, contact_px: np.ndarray, path_px: np.ndarray, k: int,
+                      mm_per_px: float) -> float:
+    """mm at the isocentre the tip (2,) px lies across the route from node k's planned wall
+    contact (2,) px: its distance to the contact less the part along the projected path
+    `path_px` (N,2) (the lag or lead that a correction or skip deals with)."""
+    off = deviation_mm(tip_px, contact_px, mm_per_px)
+    short = along_path_shortfall_px(tip_px, path_px, k) * mm_per_px
+    return float(np.sqrt(max(off * off - short * short, 0.0)))
+
+
 def along_path_shortfall_px(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> float:
     """How far (px) the tip's image lags behind node k along the projected path, its place
     searched within SHORTFALL_WINDOW nodes of k (a plan may wander back over itself)."""
@@ -342,7 +369,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            points: np.ndarray, k: int, mm_per_px: float, limits: LoopLimits,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
            path_px: np.ndarray | None = None, radius_mm: float | np.ndarray = 0.0,
-           wrong_branch_mm: float = float("nan")) -> Decision:
+           wrong_branch_mm: float = float("nan"),
+           contact_px: np.ndarray | None = None) -> Decision:
     """The loop's decision after executing the step that should bring the tip to node k.
 
     "In the right vessel" is judged in the image against the corridor of the whole planned
@@ -353,7 +381,11 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     the path is corrected by insertion; a tip outside the corridor is retried (retract and
     rotate) and then replanned; one more than max_deviation_mm outside the corridor holds.
     So is a tip whose back-projection lies in a wrong branch, `wrong_branch_mm` outside the
-    route's 3D corridor (`wrong_branch_excess_mm`), though its image is in the corridor."""
+    route's 3D corridor (`wrong_branch_excess_mm`), though its image is in the corridor.
+    A tip on schedule but more than align_mm (and at most the vessel's diameter + the
+    lumen margin) across the route from the step's planned wall contact (`contact_px` (2,)
+    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm is aligned (turned
+    onto that wall), once per step."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
@@ -438,6 +470,15 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                               limits.max_correction_mm))
         return Decision("correct", k, f"tip {dev:.2f} mm off, {short:+.2f} mm along the path",
                         dev, short, lag_mm=lag)
+    if contact_px is not None and path_px is not None:
+        off = beside_contact_mm(obs.tip_px, contact_px, path_px, k, mm_per_px)
+        r_k = float(np.atleast_1d(radius_mm)[min(k, np.size(radius_mm) - 1)])
+        beside = limits.align_mm < off <= 2.0 * r_k + limits.lumen_margin_mm  # on the far wall
+        if (beside and r_k <= limits.align_radius_mm and state.step_aligns == 0
+                and state.aligns < limits.max_aligns):
+            return Decision("align", k, f"tip {off:.2f} mm beside the planned wall contact of "
+                            f"node {k} (limit {limits.align_mm} mm): turn onto that wall",
+                            dev, short)
     if last_step:
         return Decision("continue", k, "last step done, tip not yet at the goal", dev, short)
     return Decision("continue", k, f"tip {dev:.2f} mm from node {k}, in the route's corridor",
@@ -545,6 +586,7 @@ class NavigationLoop:
         self.state.catheter_parked_mm = float("nan")
         self.points = node_centres(plan)
         self.contacts = node_points(plan)
+        self.contacts_px = np.asarray(self.project(self.contacts), float)
         self.steps = plan_steps(plan)
         self.points_px = np.asarray(self.project(self.points), float)
         radii = node_radii_of(plan)
@@ -558,7 +600,8 @@ class NavigationLoop:
                 "blind_steps": st.blind_steps, "lost_at_edge": st.lost_at_edge,
                 "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm,
                 "catheter_follows": st.catheter_follows,
-                "catheter_parked_mm": st.catheter_parked_mm}
+                "catheter_parked_mm": st.catheter_parked_mm, "aligns": st.aligns,
+                "step_aligns": st.step_aligns}
 
     def _emit(self, kind: str, **data) -> None:
         self.sink({"type": kind, "t": self.clock(), **data})
@@ -665,7 +708,7 @@ class NavigationLoop:
                                             self.radii, lim) if obs.found else float("nan"))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
                          self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
-                         self.points_px, self.radii, wrong)
+                         self.points_px, self.radii, wrong, self.contacts_px[k])
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
@@ -698,7 +741,10 @@ class NavigationLoop:
                 if obs.found:  # in the route's corridor (else the decision is no continue)
                     st.good_step = st.step
                 st.step += 1
-                st.step_corrections = 0
+                st.step_corrections = st.step_aligns = 0
+            elif dec.kind == "align":  # the next pass sends the same step at the roll found
+                self._align(obs, k)
+                arrival = None
             elif dec.kind == "look":
                 self._look(axes)  # the next pass sends the same step, turned
             elif dec.kind == "park":  # from this step on the wire alone goes on
@@ -738,7 +784,7 @@ class NavigationLoop:
         restarts wherever the tip is seen on schedule or has skipped ahead, and closes on a
         retry, replan, look or park (reopened at the next tip seen)."""
         st = self.state
-        if dec.kind in ("retry", "replan", "look", "park"):
+        if dec.kind in ("retry", "replan", "look", "park", "align"):
             st.window_arc_mm, st.feed_mm = float("nan"), 0.0
             return
         on_time = dec.kind == "continue" and abs(dec.shortfall_mm) <= self.limits.correct_mm
@@ -756,6 +802,50 @@ class NavigationLoop:
         st.looks += 1
         st.roll_offset_deg = wrap_roll(st.roll_offset_deg + self.limits.look_roll_deg)
         self._emit("look", attempt=st.looks, roll_offset_deg=st.roll_offset_deg)
+
+    def _align(self, obs: Observation, k: int) -> None:
+        """Turn both tools in place through ALIGN_ROLLS_DEG from the present roll (toward a
+        zero roll offset, so the tools unwind), observing the tip after each turn, and keep
+        the offset whose tip came nearest node k's planned wall contact in the image if that
+        at least halves (ALIGN_GAIN) the present roll's distance, else the present roll.
+        Every look is logged ("align_check") with its inputs, the choice as "align"."""
+        st = self.state
+        st.aligns += 1
+        st.step_aligns += 1
+        here = dict(st.last_axes)
+        errors = {0.0: self._contact_error(obs.tip_px, k)}
+        base = st.roll_offset_deg
+        sign = 1.0 if base <= 0 else -1.0  # sweep toward no offset: the tools unwind
+        offsets = [sign * o for o in ALIGN_ROLLS_DEG]
+        for off in offsets:
+            turned = dict(here)
+            turned["guidewire_rotation_deg"] += off
+            if st.catheter_follows:
+                turned["catheter_rotation_deg"] += off
+            self._command(turned, f"plan{st.replans}-align{st.aligns}-r{off:g}-c{st.commands}",
+                          None)
+            seen = self.observer.observe(after=self.clock())
+            tip = seen.tip_px if seen.found else None
+            errors[off] = self._contact_error(tip, k)
+            self._emit("align_check", frame_index=seen.frame_index, roll_offset_deg=off,
+                       tip_px=None if tip is None else list(map(float, tip)),
+                       contact_error_mm=errors[off])
+        best = min(errors, key=lambda o: errors[o])
+        if not errors[best] <= ALIGN_GAIN * errors[0.0]:  # no clear gain: keep the roll it had
+            best = 0.0
+        last = offsets[-1]  # turn on to the chosen roll the short way round
+        turn = min((best + w for w in (-360.0, 0.0, 360.0)), key=lambda o: abs(o - last))
+        st.roll_offset_deg = wrap_roll(base + turn)
+        st.align_offset_deg += turn
+        self._emit("align", attempt=st.aligns, node=k, roll_offset_deg=st.roll_offset_deg,
+                   turned_deg=best, errors_mm={f"{o:g}": e for o, e in errors.items()})
+
+    def _contact_error(self, tip_px, k: int) -> float:
+        """`beside_contact_mm` of a tip (2,) px at node k (inf: unseen)."""
+        if tip_px is None:
+            return float("inf")
+        return beside_contact_mm(np.asarray(tip_px, float), self.contacts_px[k], self.points_px,
+                                 k, self.mm_per_px)
 
     def _back_axes(self, axes: dict) -> dict:
         """The target `retract_mm` behind the last step whose tip was in the route (both
@@ -782,6 +872,9 @@ class NavigationLoop:
         (the retries count restarts there)."""
         st, lim = self.state, self.limits
         st.catheter_parked_mm = float("nan")  # both tools are pulled back: it follows again
+        # pulled back out of where it was aligned: the search turns from the roll before
+        st.roll_offset_deg = wrap_roll(st.roll_offset_deg - st.align_offset_deg)
+        st.align_offset_deg = 0.0
         if st.retries == 0:
             st.search_base_deg = st.roll_offset_deg
         st.trouble_step = max(st.trouble_step, st.step)

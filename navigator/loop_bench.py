@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 
 MODES = {
-    # name: (closed_loop, rotation)
-    "closed": (True, "steered"),
-    "open-steered": (False, "steered"),
-    "open-paper": (False, "paper"),
+    # name: (closed_loop, rotation, align onto the planned wall: LoopLimits.align_mm)
+    "closed": (True, "steered", True),
+    "closed-no-align": (True, "steered", False),
+    "open-steered": (False, "steered", False),
+    "open-paper": (False, "paper", False),
 }
 
 
@@ -41,9 +42,10 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     from navigator.errors import NavigatorError
     from navigator.loop import LoopLimits
 
-    closed, rotation = MODES[mode]
+    closed, rotation, align = MODES[mode]
     rec = Path(out) / f"{anatomy}-{target}-s{seed}-{mode}"
-    limits = LoopLimits() if max_steps is None else replace(LoopLimits(), max_steps=max_steps)
+    limits = LoopLimits() if align else LoopLimits(align_mm=math.inf)
+    limits = limits if max_steps is None else replace(limits, max_steps=max_steps)
     cfg = RunConfig(anatomy=anatomy, target=target, seed=seed, record=rec, closed_loop=closed,
                     rotation=rotation, registration_error_mm=registration_error_mm(seed),
                     limits=limits, image_every=10, replan_budget_s=None,
@@ -57,7 +59,7 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     s = res.summary()
     an = run_analysis([rec], out=rec / "analysis").summary["pooled"]
     row.update({k: s[k] for k in ("stop", "true_success", "true_success_faces", "duration_s",
-                                  "corrections", "replans",
+                                  "corrections", "replans", "aligns",
                                   "commands",
                                   "latency_ms_median", "latency_ms_max", "replan_ms_max",
                                   "latency_over_budget",
@@ -69,6 +71,7 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     row["wrong_branch_frames_over_10mm"] = int((depth > WRONG_BRANCH_DEEP_MM).sum())
     row["tracking_error_mm_max"] = an["tracking_error_mm"].get("max")
     row["tracking_error_mm_mean"] = an["tracking_error_mm"].get("mean")
+    row["tracking_error_mm_median"] = an["tracking_error_mm"].get("median")
     return row
 
 
@@ -136,9 +139,11 @@ def _agg(rows: list[dict]) -> dict:
                                       if ok else None),
             "tracking_error_mm_max": stat("tracking_error_mm_max", max),
             "tracking_error_mm_mean": stat("tracking_error_mm_mean", np.mean),
+            "tracking_error_mm_median_of_runs": stat("tracking_error_mm_median", np.median),
             "true_tip_error_mm_max": stat("true_tip_error_mm_max", max),
             "corrections_mean": stat("corrections", np.mean),
             "replans_mean": stat("replans", np.mean),
+            "aligns_mean": stat("aligns", np.mean),
             "latency_ms_median": stat("latency_ms_median", np.median),
             "latency_ms_max": stat("latency_ms_max", max),
             "commands_over_latency_budget": stat("latency_over_budget", sum),
@@ -217,7 +222,7 @@ def print_table(res: dict) -> None:
     c = Console()
     t = Table(title="bench loop: runs")
     cols = ("anatomy", "target", "seed", "mode", "stop", "ended_in", "true_success",
-            "duration_s", "commands", "corrections", "replans", "tracking_error_mm_max",
+            "duration_s", "commands", "corrections", "replans", "aligns", "tracking_error_mm_max",
             "true_tip_error_mm_max", "latency_ms_max")
     for col in cols:
         t.add_column(col)

@@ -124,8 +124,8 @@ def replay_cmd(
 def bench_loop_cmd(
     seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
     first_seed: int = typer.Option(0, "--first-seed", min=0,
-                                   help="The first seed (0-5 tuned, 6-41 used; "
-                                        "held out: 42 on)."),
+                                   help="The first seed (0-5 tuned, 6-47 used; "
+                                        "held out: 48 on)."),
     anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies"),
     targets: str = typer.Option("lcca,rcca", "--targets"),
     jobs: int = typer.Option(2, "--jobs"),
@@ -133,14 +133,23 @@ def bench_loop_cmd(
     as_json: bool = typer.Option(False, "--json"),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1,
                                             help="Stop each run after this many commands."),
+    modes: str = typer.Option("closed,open-paper", "--modes",
+                              help="Comma-separated: closed, closed-no-align (the closed "
+                                   "loop without turning onto the planned wall), "
+                                   "open-steered, open-paper."),
 ) -> None:
     """Closed loop vs open loop (the paper's way) on the digital twin with realistic losses
     and a 1-2 mm registration error: success, time, tracking error, corrections, latency."""
-    from navigator.loop_bench import print_table, run_bench
+    from navigator.loop_bench import MODES, print_table, run_bench
 
+    chosen = tuple(m for m in modes.split(",") if m)
+    bad = [m for m in chosen if m not in MODES]
+    if bad or not chosen:
+        raise typer.BadParameter(f"unknown mode(s) {bad}; choose from {', '.join(MODES)}",
+                                 param_hint="--modes")
     res = run_bench(seeds, [a for a in anatomies.split(",") if a],
-                    [t for t in targets.split(",") if t], jobs, out, max_steps=max_steps,
-                    first_seed=first_seed)
+                    [t for t in targets.split(",") if t], jobs, out, modes=chosen,
+                    max_steps=max_steps, first_seed=first_seed)
     if as_json:
         typer.echo(json.dumps(res))
     else:

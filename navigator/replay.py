@@ -15,6 +15,7 @@ from navigator.loop import (
     decide,
     decide_blind,
     node_centres,
+    node_points,
     node_radii_of,
     wrong_branch_excess_mm,
 )
@@ -25,6 +26,7 @@ def _limits(session: dict) -> LoopLimits:
     raw = {k: (math.inf if v is None else v) for k, v in raw.items()}
     if raw:  # recorded before a limit existed: its rule was not applied then
         raw.setdefault("wrong_branch_mm", math.inf)
+        raw.setdefault("align_mm", math.inf)
     return LoopLimits(**raw) if raw else LoopLimits()
 
 
@@ -111,9 +113,10 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 r_k = float(ev.get("radius_mm", 0.0)) if radii is None else radii
                 wrong = (wrong_branch_excess_mm(obs.tip_mm, in_wrong_branch, pts, r_k, limits)
                          if obs.found else float("nan"))
+                contact_px = registration.project(carm, node_points(plan)[k][None])[0]
                 got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
                              goal, k == len(pts) - 1, registration.project(carm, pts), r_k,
-                             wrong)
+                             wrong, contact_px)
             if got.kind == want["kind"]:
                 agree += 1
             else:

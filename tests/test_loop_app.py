@@ -185,6 +185,26 @@ def test_bench_loop_command_runs_the_seeds_asked_for_in_both_modes():
     assert out["modes"]["closed"]["runs"] == 1 and out["machine"]["probe_s"] > 0
 
 
+def test_bench_loop_modes_compare_the_closed_loop_with_and_without_aligning(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from navigator.cli import build_app
+
+    args = ["bench", "loop", "--seeds", "1", "--anatomies", "classic", "--targets", "rcca",
+            "--jobs", "1", "--max-steps", "2", "--json", "--out", str(tmp_path)]
+    res = CliRunner().invoke(build_app(), args + ["--modes", "closed-no-align"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output)
+    assert [r["mode"] for r in out["rows"]] == ["closed-no-align"]
+    session = json.loads((tmp_path / "classic-rcca-s0-closed-no-align" / "session.json")
+                         .read_text())
+    assert session["configuration"]["limits"]["align_mm"] is None  # inf: switched off
+    bad = CliRunner().invoke(build_app(), args + ["--modes", "closed,sideways"])
+    assert bad.exit_code != 0 and "sideways" in bad.output
+
+
 def test_perception_marks_the_first_frame_after_each_motion_and_replay_reads_the_mark():
     from navigator.imaging.sources import Frame
     from navigator.perception import Perception

@@ -17,11 +17,12 @@ from navigator.twin.rig import TwinSettings
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    """A short closed-loop run on the classic phantom (12 commands), recorded."""
+    """A short closed-loop run on the classic phantom (30 commands, two alignments onto the
+    planned wall among them), recorded."""
     rec = tmp_path_factory.mktemp("runs") / "classic-rcca"
     cfg = RunConfig(anatomy="classic", target="rcca", record=rec, seed=0,
                     twin=TwinSettings(losses="realistic", speedup=200.0),
-                    limits=replace(LoopLimits(), max_steps=12))
+                    limits=replace(LoopLimits(), max_steps=30))
     return run_navigation(cfg), rec
 
 
@@ -66,6 +67,8 @@ def test_twin_ground_truth_never_reaches_the_controller(short_run):
 
 def test_replay_reproduces_the_recorded_decisions(short_run):
     _res, rec = short_run
+    aligns = [e for e in Recording.open(rec).events() if e.get("type") == "align"]
+    assert aligns, "the run should turn the tools onto the planned wall at least once"
     rep = replay(rec)
     assert rep["decisions"] > 0
     assert rep["differences"] == [] and rep["agree"] == rep["decisions"]

@@ -19,7 +19,7 @@ import numpy as np
 from navigator.errors import InputError
 from navigator.loop import AXES
 
-LOOKS = ("decision", "retract_check")  # events taken on a fresh frame
+LOOKS = ("decision", "retract_check", "align_check")  # events taken on a fresh frame
 
 
 def _rounded(axes: dict, decimals: int, pre_mm: float):
