@@ -34,8 +34,9 @@ planned wall contact (the paper's tracking error) is aligned: both tools are tur
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
 it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
-the vessel); a retry takes that turn back before its roll search. Every target is clamped to the start configuration before it is sent, split
-into moves of bounded size, and never sent twice in a row; move ids are unique.
+the vessel); a retry takes that turn back before its roll search. Every target is clamped
+to the start configuration before it is sent, split into moves of bounded size, and never
+sent twice in a row; move ids are unique.
 """
 
 from __future__ import annotations
@@ -196,6 +197,8 @@ class LoopState:
     step_aligns: int = 0           # ... at the current step
 
 
+# the events the loop logs on a fresh frame it looked at (what a replay must solve for)
+LOOK_EVENTS = ("decision", "retract_check", "align_check")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)

@@ -63,6 +63,10 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
     registration = Registration(np.asarray(r["R"], float), np.asarray(r["t_mm"], float))
     limits = _limits(s)
     plans = _plans(rec)
+    # per plan: lumen centres (N,3), radii (N,) or None, centres and contacts in the image
+    routes = {pid: (node_centres(p), node_radii_of(p),
+                    registration.project(carm, node_centres(p)),
+                    registration.project(carm, node_points(p))) for pid, p in plans.items()}
     frame_plan = {ev["index"]: int(ev.get("plan_id", 0)) for ev in rec.events("frame")}
     recorded = [ev for ev in rec.events() if ev.get("type") == "decision"
                 or ev.get("kind") == "decision"]
@@ -96,11 +100,10 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 kind = type(getattr(state, key))
                 setattr(state, key, kind(val) if val is not None else kind("nan"))
             k = int(want["step"])
-            plan = plans.get(frame_plan.get(obs.frame_index, 0), plans[0])
-            pts = node_centres(plan)
-            radii = node_radii_of(plan)
+            pts, radii, pts_px, contacts_px = routes.get(frame_plan.get(obs.frame_index, 0),
+                                                         routes[0])
             k = min(k, len(pts) - 1)
-            exp_px = np.asarray(ev.get("expected_px") or registration.project(carm, pts[k][None])[0])
+            exp_px = np.asarray(ev.get("expected_px") or pts_px[k])
             goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px))
             if ev.get("observable") is False:
                 got = decide_blind(k, state.blind_steps, limits)
@@ -113,10 +116,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 r_k = float(ev.get("radius_mm", 0.0)) if radii is None else radii
                 wrong = (wrong_branch_excess_mm(obs.tip_mm, in_wrong_branch, pts, r_k, limits)
                          if obs.found else float("nan"))
-                contact_px = registration.project(carm, node_points(plan)[k][None])[0]
                 got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
-                             goal, k == len(pts) - 1, registration.project(carm, pts), r_k,
-                             wrong, contact_px)
+                             goal, k == len(pts) - 1, pts_px, r_k, wrong, contacts_px[k])
             if got.kind == want["kind"]:
                 agree += 1
             else:

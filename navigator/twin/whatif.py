@@ -17,9 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from navigator.errors import InputError
-from navigator.loop import AXES
-
-LOOKS = ("decision", "retract_check", "align_check")  # events taken on a fresh frame
+from navigator.loop import AXES, LOOK_EVENTS
 
 
 def _rounded(axes: dict, decimals: int, pre_mm: float):
@@ -63,7 +61,7 @@ def replay_mechanics(recording: str | Path, until=None):
             if until is not None and until(e):
                 break
             pending = e["axes"]
-        elif e.get("type") in LOOKS:
+        elif e.get("type") in LOOK_EVENTS:
             if pending is not None:
                 shapes = mech.update(_rounded(pending, decimals, pre))
                 last, pending = dict(pending), None
