@@ -21,11 +21,13 @@ back-projection lies in a wrong branch, wrong_branch_mm outside the route's 3D c
 (its image may still lie in the corridor): both tools are pulled back behind the last step
 that was in the corridor, then further until the tip is seen back in it (and out of the
 branch), turned by the next RETRY_ROLLS_DEG offset (nearest first), and advanced step by
-step; after max_retries the loop replans from the observed tip (from back in the route when no
-route leaves from the tip; when none does there either, the roll search starts over from a
-turned base, up to max_replans). From the fifth retry on, the following catheter comes
-CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the wire fed
-(stall_mm) is retried the same way, its useless insertion taken back, except within
+step; after max_retries the loop replans from the tip pulled back into the route (a tip off
+the route is planned from only when no step of the plan has had it in the route: its
+back-projection may take the route's vessel for the branch it is in, and the new route then
+leads where the tip is not); when no route leaves from there either, the roll search starts
+over from a turned base, up to max_replans. From the fifth retry on, the following
+catheter comes CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the
+wire fed (stall_mm) is retried the same way, its useless insertion taken back, except within
 park_within_mm of the route's end: there the following catheter stays where it is and the
 wire alone goes on (park; both pushed together buckle in the arch). At most
 max_blind_steps steps in a row run without seeing the tip. A tip on schedule in a narrow
@@ -958,14 +960,15 @@ class NavigationLoop:
         return back
 
     def _replan(self, obs: Observation, axes: dict) -> bool:
-        """Plan again from the observed tip; when no route leaves from there (a tip inside a
-        wrong branch), pull the tools back into the route (as a retry does) and plan again
-        from the tip seen there; when that fails with the tip in a wrong branch, pull back
-        until it is out (`in_wrong_branch`) and plan once more. The new plan's steps start
-        at the axes it was planned at."""
+        """Plan again from the observed tip if it is on the route (`_on_route`) or no step of
+        the plan has been; else, or when no route leaves from there, pull the tools back
+        into the route (as a retry does) and plan from the tip seen there; when that fails
+        with the tip in a wrong branch, pull back until it is out (`in_wrong_branch`) and
+        plan once more. The new plan's steps start at the axes it was planned at."""
         st = self.state
         self.fresh_arrival = None
-        if self._replan_from(obs, axes, st.step + 1):
+        if ((st.good_step < 0 or self._on_route(obs))
+                and self._replan_from(obs, axes, st.step + 1)):
             return True
         if st.good_step < 0 or st.replans >= self.limits.max_replans:
             return False
@@ -982,6 +985,18 @@ class NavigationLoop:
         back = self._retract_into_route(back, leave_branch=True)
         again = self._look_again()
         return bool(again.found) and self._replan_from(again, back, st.good_step + 1)
+
+    def _on_route(self, obs: Observation) -> bool:
+        """The observed tip lies in the route's corridor and not deep in a wrong branch: its
+        back-projection can start a plan (off the route, the ray's wall crossing nearest the
+        last estimate is often on the route's vessel while the tip is in the branch)."""
+        if not obs.found or obs.tip_px is None:
+            return False
+        excess, _side, _tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
+                                                 self.mm_per_px, self.limits)
+        wrong = wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
+                                       self.radii, self.limits)
+        return bool(excess <= 0 and not wrong > self.limits.wrong_branch_mm)
 
     def _look_again(self) -> Observation:
         """A frame after the retraction; the next command is decided on it."""

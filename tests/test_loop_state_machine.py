@@ -203,8 +203,9 @@ def test_replan_that_finds_nothing_stops_with_plan_failed():
 
 
 def test_replan_inside_a_wrong_branch_pulls_back_into_the_route_and_plans_from_there():
-    """Past z = 6 mm the tip goes 4 mm sideways (a wrong branch) where no route starts: the
-    loop pulls the tools back into the route and plans from the tip seen there."""
+    """Past z = 6 mm the tip goes 4 mm sideways (a wrong branch): the loop does not plan from
+    a tip off the route (one view's back-projection of it is unreliable) but pulls the tools
+    back into the route and plans from the tip seen there."""
     clock, robot = Clock(), FakeRobot()
 
     class WrongBranch(TipFollowsInsertion):
@@ -226,8 +227,8 @@ def test_replan_inside_a_wrong_branch_pulls_back_into_the_route_and_plans_from_t
 
     out = make_loop(robot, WrongBranch(robot, clock), clock, replan=replan,
                     plan=straight_plan(n=6, step_mm=4.0), max_retries=0, retract_mm=4.0).run()
-    assert out.stop == L.GOAL and out.replans == 2
-    assert abs(starts[0][0]) > 1.0 and abs(starts[1][0]) < 1e-9
+    assert out.stop == L.GOAL and out.replans == 1
+    assert len(starts) == 1 and abs(starts[0][0]) < 1e-9
     assert any("replan-back" in m[0] for m in robot.moves)
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
 
@@ -262,9 +263,8 @@ def test_a_replan_failing_in_a_wrong_branch_pulls_the_tools_out_of_it_and_plans_
                      max_retries=0, retract_mm=2.0, retract_step_mm=2.0)
     loop.sink = events.append
     out = loop.run()
-    assert out.stop == L.GOAL and out.replans == 3
-    assert [round(float(s[2])) for s in starts[1:]] == [10, 6]
-    assert abs(starts[0][0]) > 1.0
+    assert out.stop == L.GOAL and out.replans == 2
+    assert [round(float(s[2])) for s in starts] == [10, 6]  # never from the branch itself
     checks = [e for e in events if e["type"] == "retract_check"]
     assert [c["wrong_branch"] for c in checks] == [False, True, True, False]
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
