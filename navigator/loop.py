@@ -36,9 +36,11 @@ planned wall contact (the paper's tracking error) is aligned: both tools are tur
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
 it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
-the vessel); a retry takes that turn back before its roll search. Every target is clamped
-to the start configuration before it is sent, split into moves of bounded size, and never
-sent twice in a row; move ids are unique.
+the vessel); a retry takes that turn back before its roll search. A tip in the goal region
+(`at_goal`) is at the goal only within goal_mm of the route's end along the projected
+route (a target running along the beam projects a tip short of it inside its ball); else
+its lag is corrected on. Every target is clamped to the start configuration before it is
+sent, split into moves of bounded size, and never sent twice in a row; move ids are unique.
 """
 
 from __future__ import annotations
@@ -76,7 +78,10 @@ class LoopLimits:
     max_deviation_mm: float = 35.0  # this far outside the route's corridor: hold (lost);
                                     # closer, retract and rotate (20 mm held 2 of 36 bench
                                     # runs that a retry from 21-25 mm off brought to the goal)
-    goal_mm: float | None = None   # tip within this of the goal point is the goal (None: plan's)
+    goal_mm: float = 2.0           # a tip in the goal region (at_goal) is at the goal when it
+                                   # is no further than this behind the route's end along the
+                                   # projected route (where the target runs along the beam, a
+                                   # tip short of the goal can project inside its ball)
     tip_lost_s: float = 1.5        # tip not seen this long: hold
     no_frame_s: float = 2.0        # no frame this long: hold
     move_timeout_s: float = 30.0
@@ -408,7 +413,9 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
             return Decision("hold", k, f"tip not seen for {lost_for:.2f} s "
                             f"(limit {limits.tip_lost_s} s)", stop=TIP_LOST)
         return Decision("continue", k, "tip not seen this frame; coasting")
-    if at_goal:
+    to_end = (along_path_shortfall_px(obs.tip_px, path_px, len(path_px) - 1) * mm_per_px
+              if path_px is not None and at_goal else 0.0)
+    if at_goal and to_end <= limits.goal_mm:
         return Decision("goal", k, "tip inside the goal region", stop=GOAL)
     dev = deviation_mm(obs.tip_px, expected_px, mm_per_px)
     if path_px is not None:  # in the image: immune to the depth ambiguity of one view

@@ -119,6 +119,45 @@ def test_perfect_execution_reaches_goal_without_corrections_and_no_motion_repeat
     assert not robot.held
 
 
+def test_a_tip_in_the_goal_region_but_short_of_the_routes_end_is_not_at_the_goal_yet():
+    """A target vessel running along the beam projects a tip short of the goal inside the
+    goal ball: at_goal alone is not the goal; the tip must also be within goal_mm of the
+    route's end along the projected route, else the last step's lag is corrected."""
+    plan = straight_plan(n=5)  # nodes at z = 0, 4, ..., 16 mm
+    pts = L.node_centres(plan)
+
+    def at_last_step(z, **limits):
+        tip = np.array([0.0, 0.0, z])
+        obs = L.Observation(0.0, True, project(tip)[0], tip, 0, 0.0)
+        return L.decide(obs, project(pts[4])[0], pts[4], pts, 4, MM_PER_PX,
+                        L.LoopLimits(**limits), L.LoopState(), 0.0, True, True, project(pts),
+                        2.0)
+
+    assert at_last_step(16.0 - 1.5).kind == "goal"
+    short = at_last_step(16.0 - 3.0)
+    assert short.kind == "correct" and short.shortfall_mm > 0
+    assert at_last_step(16.0 - 3.0, goal_mm=float("inf")).kind == "goal"  # the rule off
+
+
+def test_the_loop_pushes_a_slipping_tip_from_the_goal_balls_edge_to_the_goal():
+    """The goal ball (5 mm around the route's end, judged on the tip alone) is entered at
+    its edge; the loop goes on correcting until the tip is within goal_mm of the end."""
+    end = 16.0
+
+    def run(**limits):
+        clock, robot = Clock(), FakeRobot()
+        loop = make_loop(robot, TipFollowsInsertion(robot, clock, gain=0.7), clock,
+                         correct_mm=2.0, **limits)
+        loop.at_goal = lambda tip_mm, tip_px: abs(tip_mm[2] - end) <= 5.0
+        out = loop.run()
+        return out, 0.7 * robot.insertion
+
+    out, tip_z = run()
+    assert out.stop == L.GOAL and end - tip_z <= 2.0 + 1e-9
+    out_off, tip_off = run(goal_mm=float("inf"))
+    assert out_off.stop == L.GOAL and end - tip_off > 2.0  # stopped at the ball's edge
+
+
 def test_insertion_slip_is_corrected_by_extra_insertion_and_reaches_goal():
     clock, robot = Clock(), FakeRobot()
     out = make_loop(robot, TipFollowsInsertion(robot, clock, gain=0.8), clock,

@@ -40,3 +40,5 @@ def test_a_recording_made_before_a_rule_existed_replays_with_that_rule_off():
     assert old.wrong_branch_mm == math.inf and old.correct_mm == 2.5
     assert old.tip_lost_s == math.inf
     assert _limits({}).wrong_branch_mm == LoopLimits().wrong_branch_mm
+    # goal_mm was recorded as None (unused) before the along-route goal test: off
+    assert _limits({"configuration": {"limits": {"goal_mm": None}}}).goal_mm == math.inf
