@@ -945,9 +945,7 @@ class NavigationLoop:
             if leave_branch:
                 wrong = obs.tip_mm is not None and bool(self.in_wrong_branch(obs.tip_mm))
             else:  # deep in a wrong branch, its image may still lie in the corridor
-                wrong = bool(wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch,
-                                                    self.points, self.radii, lim)
-                             > lim.wrong_branch_mm)
+                wrong = self._deep_in_wrong_branch(obs)
             self._emit("retract_check", frame_index=obs.frame_index,
                        tip_px=list(map(float, obs.tip_px)), excess_mm=excess,
                        corridor_mm=tol, extra_mm=extra, wrong_branch=wrong)
@@ -1001,9 +999,14 @@ class NavigationLoop:
             return False
         excess, _side, _tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
                                                  self.mm_per_px, self.limits)
-        wrong = wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
-                                       self.radii, self.limits)
-        return bool(excess <= 0 and not wrong > self.limits.wrong_branch_mm)
+        return bool(excess <= 0) and not self._deep_in_wrong_branch(obs)
+
+    def _deep_in_wrong_branch(self, obs: Observation) -> bool:
+        """The tip's back-projection lies in a wrong branch, more than wrong_branch_mm
+        outside the route's 3D corridor (`wrong_branch_excess_mm`)."""
+        return bool(wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
+                                           self.radii, self.limits)
+                    > self.limits.wrong_branch_mm)
 
     def _look_again(self) -> Observation:
         """A frame after the retraction; the next command is decided on it."""
