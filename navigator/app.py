@@ -473,6 +473,9 @@ class _Sinks:
         self.pending: list[tuple] = []
 
     def event(self, ev: dict) -> None:
+        if ev.get("type") == "plan":  # queued: the replan's budget is the command's
+            self._plan(ev)
+            return
         if self.writer is not None:
             self.writer.append_event(ev)
         if self.logger is not None and ev.get("type") in ("state", "decision", "replan"):
@@ -488,6 +491,16 @@ class _Sinks:
                 self.logger.log_scalars(t, {"error/tracking_mm": ev["decision"]["deviation_mm"]})
         if self.logger is not None and ev.get("type") == "command":
             self.logger.log_axes(ev["t"] - self.t0, command=ev["axes"])
+
+    def _plan(self, ev: dict) -> None:
+        """A new plan in force ("plan": the loop's, old route spliced in front)."""
+        if self.writer is not None:
+            self.later(self.writer.append_event, ev)
+        if self.logger is not None:
+            plan = ev["plan"]
+            self.later(self.logger.log_plan, node_points(plan),
+                       [n.get("primitive", "") for n in plan["nodes"]], None, None,
+                       ev["t"] - self.t0, ev["plan_id"])
 
     def frame(self, frame, det, track, tip_mm, timings) -> None:
         """Take a frame's results; the recording and rerun work waits for `drain` (after
@@ -507,7 +520,7 @@ class _Sinks:
                    "tip_mm": None if tip_mm is None else list(map(float, tip_mm)),
                    "cov_px2": track.covariance.tolist()}
         self.later(self._log_frame, frame, det, tracker, tip_mm, timings, node, self.frames,
-                   0 if loop is None else loop.state.replans,
+                   0 if loop is None else loop.plan_id,
                    None if loop is None else loop.points_px)
         if len(self.pending) >= MAX_PENDING:  # bounds what a crash (kill -9) can lose
             self.drain()
@@ -694,16 +707,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                 return None
             if not p.success:
                 return None
-            new = execution_plan(p, cfg.rotation, zero_bend, anatomy)
-            plan_id = loop_ref[0].state.replans + 1
-            if writer is not None:  # queued: the replan's budget is the command's
-                sinks.later(writer.append_event, {"kind": "plan", "plan_id": plan_id,
-                                                  "plan": new})
-            if logger is not None:
-                sinks.later(logger.log_plan, node_points(new),
-                            [n["primitive"] for n in new["nodes"]], None, None,
-                            clock() - sinks.t0, plan_id)
-            return new
+            return execution_plan(p, cfg.rotation, zero_bend, anatomy)
 
         limits = cfg.limits if cfg.closed_loop else replace(OPEN_LOOP,
                                                              max_steps=cfg.limits.max_steps)

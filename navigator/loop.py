@@ -128,6 +128,8 @@ class LoopLimits:
                                    # turned through ALIGN_ROLLS_DEG and kept at the roll that
                                    # brings the tip nearest the contact (once per step)
     max_aligns: int = 12           # alignments per run
+    splice: bool = True            # a new plan keeps the old route behind its start
+                                   # (`splice_plan`)
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
                                    # a following catheter (a wire pulled back into it by the
                                    # retractions can be neither seen nor steered)
@@ -213,6 +215,7 @@ CATHETER_LEAD_MM, LEAD_AFTER_RETRIES = 6.0, 4
 # roll offsets (deg, both tools, from the present roll) an alignment looks at, in order
 ALIGN_ROLLS_DEG = (60.0, 120.0, 180.0, 240.0, 300.0)
 ALIGN_GAIN = 0.5  # a new roll is kept only when it brings the tip at least this much nearer
+SPLICE_BEHIND_MM = 0.5  # an old plan's step kept behind a new one ends at least this far back
 ROLL_WRAP_DEG = 540.0  # a roll offset beyond this is taken back by whole turns (the robot's
                        # rotation travel is a few turns; the tip's roll repeats every turn)
 
@@ -262,6 +265,29 @@ def plan_steps(plan) -> list[dict]:
     """The plan's steps as dicts with 'absolute' and 'relative' AXES dicts."""
     steps = plan["steps"] if isinstance(plan, dict) else plan.to_dict()["steps"]
     return [s if isinstance(s, dict) else asdict(s) for s in steps]
+
+
+def splice_plan(old: dict, keep: int, new: dict, shift: dict) -> dict:
+    """The plan `new` behind the first `keep` steps of `old` and their nodes: old's steps
+    with their absolute axes shifted by `shift` (AXES dict: old plan base - new plan base),
+    then a bridge step to new's start node (all axes 0: where the new plan was planned
+    from), then new's steps. So the route the tip came along stays in the loop's corridor
+    after a replan: a retry pulls back into it and re-advances along it, as it would have
+    on the old plan (the new plan's own route starts at the tip)."""
+    old_steps, new_steps = plan_steps(old), plan_steps(new)
+    steps = []
+    for s in old_steps[:keep]:
+        steps.append({**s, "absolute": {a: float(s["absolute"][a]) + shift[a] for a in AXES}})
+    steps.append({"index": keep, "primitive": "bridge", "absolute": dict.fromkeys(AXES, 0.0)})
+    steps += new_steps
+    prev = dict.fromkeys(AXES, 0.0) if keep == 0 else steps[keep - 1]["absolute"]
+    steps[keep]["relative"] = {a: -prev[a] for a in AXES}
+    steps = [{**s, "index": i} for i, s in enumerate(steps)]
+    out = {k: v for k, v in new.items() if k not in ("nodes", "steps")}
+    out["nodes"] = list(old["nodes"][:keep + 1]) + list(new["nodes"])
+    out["steps"] = steps
+    out["spliced_steps"] = keep  # the bridge's index
+    return out
 
 
 def deviation_mm(tip_px: np.ndarray, expected_px: np.ndarray, mm_per_px: float) -> float:
@@ -586,6 +612,7 @@ class NavigationLoop:
         self.latencies_ms: list[float] = []
         self.replan_ms: list[float] = []
         self.fresh_arrival: float | None = None
+        self.plan_id = 0  # the plan in force: 0 the first, then the replans count it came at
         self._set_plan(plan)
 
     def _set_plan(self, plan) -> None:
@@ -1029,6 +1056,7 @@ class NavigationLoop:
                    start_mm=list(map(float, obs.tip_mm)))
         if new is None or len(plan_steps(new)) == 0:
             return False
+        old, old_base, good = self.plan, dict(st.base), st.good_step
         self._set_plan(new)
         # the new steps start where the tools are: target_axes adds the offsets back
         st.base = {a: axes[a] for a in AXES}
@@ -1044,4 +1072,26 @@ class NavigationLoop:
             st.base["catheter_rotation_deg"] -= st.roll_offset_deg
         st.step = 0
         st.step_corrections = 0
+        keep = self._steps_behind(old, new, old_base, good) if self.limits.splice else 0
+        if keep > 0:  # the route behind stays the loop's: see splice_plan
+            shift = {a: old_base[a] - st.base[a] for a in AXES}
+            self._set_plan(splice_plan(old, keep, new, shift))
+            st.step, st.good_step = keep + 1, keep  # the bridge ends where the tip was seen
+        self.plan_id = st.replans
+        plan = self.plan if isinstance(self.plan, dict) else self.plan.to_dict()
+        self._emit("plan", plan_id=self.plan_id, plan=plan, spliced_steps=keep)
         return True
+
+    def _steps_behind(self, old, new, old_base: dict, good: int) -> int:
+        """How many of the old plan's first steps, up to its last good one, end behind the
+        wire's insertion now (st.base: the new plan's start); 0 without a good step (or
+        with plans that are not dicts)."""
+        if good < 0 or not isinstance(old, dict) or not isinstance(new, dict):
+            return 0
+        st, ins = self.state, "guidewire_insertion_mm"
+        keep = 0
+        for s in plan_steps(old)[:good + 1]:
+            if float(s["absolute"][ins]) + old_base[ins] - st.base[ins] >= -SPLICE_BEHIND_MM:
+                break
+            keep += 1
+        return keep

@@ -22,8 +22,9 @@ skips a torn last line with a warning.
 
 Event lines (all optional except "kind"; "type" is accepted for "kind"; the writer adds
 "seq" and "wall_time"): see `frame_event` for the per-frame line the analysis reads;
-other kinds: "state", "decision", "command", "replan", "plan" ({"plan_id", "plan"}: a new
-plan after a replan), "end".
+other kinds: "state", "decision", "command", "replan", "plan" ({"plan_id", "plan"}: the
+plan in force after a replan, the old route spliced in front, `navigator.loop.splice_plan`),
+"end".
 
 A user-assembled folder works too: frames (PNG/TIFF, sorted by name) in `frames/` or the
 folder itself, plus a session.json with "plan" (at least "nodes"), "calibration" and

@@ -340,21 +340,25 @@ def test_a_second_replan_in_a_shorter_new_plan_does_not_index_the_old_plans_step
     assert out.stop == L.PLAN_FAILED and robot.held
 
 
-def test_a_new_plan_gets_its_own_roll_search():
-    """The retries spent at step 5 of the old plan, the loop replans; when the tip leaves the
-    new plan at its step 1 it is retried (retract and rotate) again, not replanned at once
-    (the trouble step used to stay an index into the old plan, the retries spent)."""
-    clock, robot = Clock(), RollRobot()
-    plans = []
+class OffPastEachStart(TipFollowsInsertion):
+    """The tip turns 4 mm sideways past z = 22 mm on the first plan and past 1 mm beyond
+    each new plan's start at the roll it was planned at, until a retry turns the tools."""
 
-    class OffTwice(TipFollowsInsertion):
-        def observe(self, after):
-            off = (robot.insertion > 22.0 and not plans) or (  # until a retry turns it
-                plans and robot.insertion > plans[-1][0] + 1.0
-                and abs(robot.rotation - plans[-1][1]) < 1e-6)
-            self.lateral = 4.0 if off else 0.0
-            return super().observe(after)
+    def __init__(self, robot, clock, plans):
+        super().__init__(robot, clock)
+        self.plans = plans
 
+    def observe(self, after):
+        r = self.robot
+        off = (r.insertion > 22.0 and not self.plans) or (
+            self.plans and r.insertion > self.plans[-1][0] + 1.0
+            and abs(r.rotation - self.plans[-1][1]) < 1e-6)
+        self.lateral = 4.0 if off else 0.0
+        return super().observe(after)
+
+
+def replan_straight_on(robot, plans):
+    """A replan 3 steps of 4 mm on from the tip; notes (insertion, roll) it was planned at."""
     def replan(start_mm, direction):
         plans.append((robot.insertion, robot.rotation))
         plan = straight_plan(n=4)
@@ -362,8 +366,17 @@ def test_a_new_plan_gets_its_own_roll_search():
             n["point"][2] += start_mm[2]
         return plan
 
-    loop = make_loop(robot, OffTwice(robot, clock), clock, plan=straight_plan(n=8),
-                     replan=replan, max_retries=2, goal_mm=50.0)
+    return replan
+
+
+def test_a_new_plan_gets_its_own_roll_search():
+    """The retries spent at step 5 of the old plan, the loop replans; when the tip leaves the
+    new plan at its step 1 it is retried (retract and rotate) again, not replanned at once
+    (the trouble step used to stay an index into the old plan, the retries spent)."""
+    clock, robot, plans = Clock(), RollRobot(), []
+    loop = make_loop(robot, OffPastEachStart(robot, clock, plans), clock,
+                     plan=straight_plan(n=8), replan=replan_straight_on(robot, plans),
+                     max_retries=2, goal_mm=50.0)
     loop.at_goal = lambda m, p: False
     out = loop.run()
     kinds = [d["kind"] for d in out.decisions]
@@ -851,3 +864,54 @@ def test_a_tip_gone_deep_into_a_branch_along_the_beam_is_pulled_out_of_it_and_re
     out = make_loop(robot, BranchAlongTheBeam(robot, clock), clock,
                     plan=straight_plan(n=6), retract_mm=1.0, retract_step_mm=2.0).run()
     assert out.stop != L.GOAL
+
+
+def test_splice_plan_keeps_the_old_routes_targets_then_bridges_to_the_new_start():
+    old, new = straight_plan(n=6), straight_plan(n=3, step_mm=2.0)
+    for n in new["nodes"]:
+        n["point"][2] += 13.0
+    new["execution"] = {"follow_gap_mm": 10.0}
+    shift = dict.fromkeys(L.AXES, 0.0)
+    shift["guidewire_insertion_mm"] = -13.0  # the new plan's base is 13 mm further in
+    shift["guidewire_rotation_deg"] = 20.0
+    out = L.splice_plan(old, 3, new, shift)
+    assert [n["point"][2] for n in out["nodes"]] == [0.0, 4.0, 8.0, 12.0, 13.0, 15.0, 17.0]
+    assert [s["index"] for s in out["steps"]] == list(range(6)) and len(out["nodes"]) == 7
+    ins = [s["absolute"]["guidewire_insertion_mm"] for s in out["steps"]]
+    assert ins == pytest.approx([-9.0, -5.0, -1.0, 0.0, 2.0, 4.0])  # in the new base
+    assert out["steps"][0]["absolute"]["guidewire_rotation_deg"] == pytest.approx(20.0)
+    bridge = out["steps"][3]
+    assert bridge["primitive"] == "bridge" and not any(bridge["absolute"].values())
+    assert bridge["relative"]["guidewire_insertion_mm"] == pytest.approx(1.0)
+    assert bridge["relative"]["guidewire_rotation_deg"] == pytest.approx(-20.0)
+    assert out["execution"] == new["execution"] and out["spliced_steps"] == 3
+    assert len(old["steps"]) == 5 and len(new["nodes"]) == 3  # the inputs are untouched
+
+
+def _retry_after_a_replan(splice: bool):
+    clock, robot, plans, events = Clock(), RollRobot(), [], []
+    loop = make_loop(robot, OffPastEachStart(robot, clock, plans), clock,
+                     plan=straight_plan(n=8), replan=replan_straight_on(robot, plans),
+                     max_retries=1, splice=splice)
+    loop.at_goal = lambda m, p: False
+    loop.sink = events.append
+    out = loop.run()
+    start = plans[0][0]
+    after = [m.guidewire_insertion_mm for i, m in robot.moves if i.startswith("plan1-retry")]
+    return out, start, after, events
+
+
+def test_a_retry_after_a_replan_pulls_back_into_the_route_behind_the_new_plans_start():
+    """The old route stays behind the new plan (splice): the first retry on the new plan
+    pulls back retract_mm behind its start into the old route and re-advances along it;
+    without the splice the tip there is outside the new plan's corridor, which does not
+    reach behind its start, and the tools are pulled back all the way."""
+    out, start, after, events = _retry_after_a_replan(splice=True)
+    assert out.replans == 1 and after
+    assert min(after) == pytest.approx(start - L.LoopLimits().retract_mm)
+    plan1 = [e for e in events if e["type"] == "plan"]
+    assert len(plan1) == 1 and plan1[0]["plan_id"] == 1 and plan1[0]["spliced_steps"] > 0
+    zs = [n["point"][2] for n in plan1[0]["plan"]["nodes"]]
+    assert zs[0] == 0.0 and zs == sorted(zs) and zs[-1] == pytest.approx(start + 12.0)
+    _out, start0, after0, _ev = _retry_after_a_replan(splice=False)
+    assert start0 == start and min(after0) == 0.0  # to the start configuration

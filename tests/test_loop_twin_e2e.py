@@ -156,3 +156,30 @@ def test_twin_runs_are_deterministic_whatever_the_machine_speed():
     a, b = run_navigation(cfg), run_navigation(cfg)
     assert a.outcome.decisions == b.outcome.decisions
     assert a.outcome.commands == b.outcome.commands and a.frames == b.frames
+
+
+def test_a_spliced_plan_is_recorded_and_replayed_as_the_loop_used_it(tmp_path):
+    """Bovine LCCA seed 0 without retries replans within a few commands; a new plan keeps
+    the old route behind it (`splice_plan`): the recording holds the plan the loop used, so
+    replay agrees on every decision, every frame names a plan the recording has (a failed
+    replan leaves the plan in force) and the analysis judges its nodes against it."""
+    from navigator.analysis.tracking_error import analyze_recording
+
+    rec = tmp_path / "bovine-lcca"
+    cfg = RunConfig(anatomy="bovine", target="lcca", record=rec, seed=0,
+                    twin=TwinSettings(losses="realistic", speedup=200.0),
+                    limits=replace(LoopLimits(), max_steps=30, max_retries=0))
+    res = run_navigation(cfg)
+    r = Recording.open(rec)
+    plans = {0: r.session["plan"], **{e["plan_id"]: e["plan"] for e in r.events("plan")}}
+    spliced = [e for e in r.events("plan") if e["spliced_steps"] > 0]
+    assert spliced, "the run should replan with the tip's route behind it"
+    keep, plan = spliced[0]["spliced_steps"], spliced[0]["plan"]
+    assert plan["steps"][keep]["primitive"] == "bridge"
+    assert len(plan["nodes"]) == len(plan["steps"]) + 1
+    assert res.outcome.replans > len(plans) - 1  # a replan failed too
+    assert {e["plan_id"] for e in r.events("frame")} <= set(plans)
+    rep = replay(rec)
+    assert rep["decisions"] > 0 and rep["differences"] == []
+    analysis = analyze_recording(r)
+    assert {n.plan_id for n in analysis.nodes} - {0}
