@@ -582,7 +582,8 @@ class NavigationLoop:
     clock: the time decisions are taken on (the frames' clock: monotonic for live sources,
     the twin's simulated time); wall: real time, for latencies and durations. idle: work
     that must not delay a command (writing and logging frames), called after each move is
-    sent, while the robot moves, and once at the end. near_edge: (2,) px -> bool, a tip seen
+    sent, while the robot moves, after each frame of a coast on a missed tip, and once at
+    the end. near_edge: (2,) px -> bool, a tip seen
     there and then lost has left the view: the loop retracts instead of turning the wire.
     in_wrong_branch: (3,) mm -> bool, the tip lies in a branch off the route (no route
     starts there): when replanning fails there, the tools are pulled back until it is out.
@@ -758,6 +759,7 @@ class NavigationLoop:
             # without a lost-tip limit (the open loop) nothing waits for the tip to reappear
             if obs.found or dec.kind != "continue" or not np.isfinite(lim.tip_lost_s):
                 return obs, dec
+            self.idle()  # no command waits on a coast: the logging queued so far is done now
 
     def _execute(self) -> tuple[str, str]:
         st, lim = self.state, self.limits

@@ -176,6 +176,22 @@ def test_tip_lost_longer_than_limit_holds_with_reason():
     assert "not seen" in out.reason
 
 
+def test_the_queued_logging_is_done_while_the_loop_coasts_on_a_missed_tip():
+    """Frames 3-8 miss the tip: the loop waits for it without a command, and does the
+    queued logging (idle) after each missed frame, so that none piles up to delay the
+    command that follows the coast (the recording drains a full queue inside a frame)."""
+    clock, robot, calls = Clock(), FakeRobot(), []
+    obs = TipFollowsInsertion(robot, clock, visible=lambda i: not 3 <= i <= 8)
+    seen = obs.observe
+    obs.observe = lambda after: (calls.append("observe"), seen(after))[1]
+    loop = make_loop(robot, obs, clock)
+    loop.idle = lambda: calls.append("idle")
+    assert loop.run().stop == L.GOAL
+    observes = [i for i, c in enumerate(calls) if c == "observe"]
+    coast = observes[2:8]  # the six missed frames, each followed by the next observe
+    assert all(calls[i + 1] == "idle" for i in coast)
+
+
 def test_no_frames_longer_than_limit_holds():
     clock, robot = Clock(), FakeRobot()
     obs = TipFollowsInsertion(robot, clock, frames=lambda i: i < 3)
