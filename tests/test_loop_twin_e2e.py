@@ -17,12 +17,15 @@ from navigator.twin.rig import TwinSettings
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    """A short closed-loop run on the classic phantom (30 commands, two alignments onto the
-    planned wall among them), recorded."""
+    """A short closed-loop run on the classic phantom (30 commands), recorded. Alignments
+    onto the planned wall are allowed in the aorta too (align_radius_mm), where the wire
+    rides the arch's outer wall and the planned contacts its inner one (about 4.5 mm off),
+    so the run aligns on any machine (which other decisions 30 commands reach differs
+    between machines: the phantom's mesh does, at its last float bits)."""
     rec = tmp_path_factory.mktemp("runs") / "classic-rcca"
     cfg = RunConfig(anatomy="classic", target="rcca", record=rec, seed=0,
                     twin=TwinSettings(losses="realistic", speedup=200.0),
-                    limits=replace(LoopLimits(), max_steps=30))
+                    limits=replace(LoopLimits(), max_steps=30, align_radius_mm=30.0))
     return run_navigation(cfg), rec
 
 
@@ -158,13 +161,25 @@ def test_twin_runs_are_deterministic_whatever_the_machine_speed():
     assert a.outcome.commands == b.outcome.commands and a.frames == b.frames
 
 
-def test_a_spliced_plan_is_recorded_and_replayed_as_the_loop_used_it(tmp_path):
+def test_a_spliced_plan_is_recorded_and_replayed_as_the_loop_used_it(tmp_path, monkeypatch):
     """Bovine LCCA seed 0 without retries replans within a few commands; a new plan keeps
     the old route behind it (`splice_plan`): the recording holds the plan the loop used, so
     replay agrees on every decision, every frame names a plan the recording has (a failed
-    replan leaves the plan in force) and the analysis judges its nodes against it."""
+    replan, here every one after the first, leaves the plan in force) and the analysis
+    judges its nodes against it."""
+    import navigator.app as app
     from navigator.analysis.tracking_error import analyze_recording
 
+    make_plan, replans = app.make_plan, []
+
+    def first_replan_only(anatomy, target, seed, start_point=None, *args, **kwargs):
+        if start_point is not None:
+            replans.append(start_point)
+            if len(replans) > 1:
+                raise app.InputError("no second replan in this test")
+        return make_plan(anatomy, target, seed, start_point, *args, **kwargs)
+
+    monkeypatch.setattr(app, "make_plan", first_replan_only)
     rec = tmp_path / "bovine-lcca"
     cfg = RunConfig(anatomy="bovine", target="lcca", record=rec, seed=0,
                     twin=TwinSettings(losses="realistic", speedup=200.0),
@@ -177,7 +192,7 @@ def test_a_spliced_plan_is_recorded_and_replayed_as_the_loop_used_it(tmp_path):
     keep, plan = spliced[0]["spliced_steps"], spliced[0]["plan"]
     assert plan["steps"][keep]["primitive"] == "bridge"
     assert len(plan["nodes"]) == len(plan["steps"]) + 1
-    assert res.outcome.replans > len(plans) - 1  # a replan failed too
+    assert len(plans) == 2 and res.outcome.replans > 1  # a replan failed too
     assert {e["plan_id"] for e in r.events("frame")} <= set(plans)
     rep = replay(rec)
     assert rep["decisions"] > 0 and rep["differences"] == []
