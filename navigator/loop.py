@@ -200,6 +200,8 @@ class LoopState:
     last_axes: dict | None = None  # the last target sent
     catheter_follows: bool = False # corrections move the catheter with the wire
     catheter_lead_mm: float = 0.0  # the catheter this much closer behind the wire (retries)
+    exposed_mm: float = 0.0        # ... but never nearer the wire's tip than this
+                                   # (LoopLimits.min_exposed_mm)
     catheter_parked_mm: float = float("nan")  # a parked catheter's insertion (nan: it follows)
     aligns: int = 0                # roll alignments onto the planned wall so far
     align_offset_deg: float = 0.0  # the part of roll_offset_deg the alignments turned
@@ -540,9 +542,12 @@ def target_axes(step: dict, state: LoopState) -> dict:
     out = {a: float(step["absolute"][a]) + state.base[a] for a in AXES}
     out["guidewire_insertion_mm"] += state.insertion_offset_mm
     if state.catheter_follows:  # but never behind the start configuration
-        out["catheter_insertion_mm"] = max(
-            out["catheter_insertion_mm"] + state.insertion_offset_mm + state.catheter_lead_mm,
-            state.catheter_floor_mm)
+        cath = out["catheter_insertion_mm"] + state.insertion_offset_mm
+        # nor, for the retries' lead or that floor, nearer the wire's tip than exposed_mm
+        # (a tip inside the catheter cannot be seen): the plan's own gap is the plan's
+        most = max(cath, out["guidewire_insertion_mm"] - state.exposed_mm)
+        out["catheter_insertion_mm"] = min(max(cath + state.catheter_lead_mm,
+                                               state.catheter_floor_mm), most)
     if np.isfinite(state.catheter_parked_mm):
         out["catheter_insertion_mm"] = state.catheter_parked_mm
     out["guidewire_rotation_deg"] += state.roll_offset_deg
@@ -608,7 +613,7 @@ class NavigationLoop:
         self.mm_per_px, self.at_goal, self.replan_fn = mm_per_px, at_goal, replan
         self.limits, self.sink, self.clock = limits, sink or (lambda e: None), clock
         self.wall = wall
-        self.state = LoopState()
+        self.state = LoopState(exposed_mm=limits.min_exposed_mm)
         self.decisions: list[dict] = []
         self.latencies_ms: list[float] = []
         self.replan_ms: list[float] = []
@@ -772,7 +777,7 @@ class NavigationLoop:
             k = st.step + 1  # node the step should bring the tip to
             axes = target_axes(self.steps[st.step], st)
             self._command(axes, f"plan{st.replans}-step{st.step}-c{st.commands}", arrival)
-            obs, dec = self._observe_until_decided(self.clock(), k, axes)
+            obs, dec = self._observe_until_decided(self.clock(), k, st.last_axes or axes)
             arrival = obs.arrival or self.wall()
             if dec.kind in ("goal", "hold"):
                 return dec.stop, dec.reason

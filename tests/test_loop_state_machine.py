@@ -738,7 +738,8 @@ def test_after_the_first_rolls_fail_the_catheter_backs_the_wire_closer():
     directs the wire), and stays there once the search succeeds."""
     clock, robot = Clock(), RollRobot()
     plan = following_plan(12.0)
-    out = make_loop(robot, RollSensitiveTip(robot, clock), clock, plan=plan).run()
+    out = make_loop(robot, RollSensitiveTip(robot, clock), clock, plan=plan,
+                    min_exposed_mm=4.0).run()
     assert out.stop == L.GOAL
     retries = [d for d in out.decisions if d["kind"] == "retry"]
     assert len(retries) > L.LEAD_AFTER_RETRIES  # -45 deg is the 6th roll tried
@@ -748,6 +749,51 @@ def test_after_the_first_rolls_fail_the_catheter_backs_the_wire_closer():
     early = [m[1] for m in robot.moves if "retry1-" in m[0]]
     assert all(m.guidewire_insertion_mm - m.catheter_insertion_mm >= 12.0 - 1e-9 for m in early
                if m.catheter_insertion_mm > 0)
+
+
+def test_the_catheters_lead_stops_min_exposed_mm_behind_the_wires_tip():
+    """With the plan's catheter 12 mm behind the wire, the retries' 6 mm lead would leave
+    6 mm of wire out: less than min_exposed_mm (8), where the tip cannot be seen; the
+    catheter stops 8 mm behind it."""
+    clock, robot = Clock(), RollRobot()
+    out = make_loop(robot, RollSensitiveTip(robot, clock), clock, plan=following_plan(12.0),
+                    min_exposed_mm=8.0).run()
+    assert out.stop == L.GOAL
+    last = robot.moves[-1][1]
+    assert last.catheter_insertion_mm == pytest.approx(last.guidewire_insertion_mm - 8.0)
+
+
+def test_a_catheter_floor_yields_to_the_exposed_wire_but_the_plans_own_gap_is_kept():
+    st = L.LoopState(catheter_follows=True, catheter_floor_mm=20.0, exposed_mm=8.0)
+    step = {"absolute": {**dict.fromkeys(L.AXES, 0.0), "guidewire_insertion_mm": 24.0,
+                         "catheter_insertion_mm": 10.0}}
+    assert L.target_axes(step, st)["catheter_insertion_mm"] == pytest.approx(16.0)
+    step["absolute"]["catheter_insertion_mm"] = 22.0  # a launch: the plan's own 2 mm gap
+    assert L.target_axes(step, st)["catheter_insertion_mm"] == pytest.approx(22.0)
+    st.exposed_mm = 0.0  # no exposure asked: the floor holds
+    step["absolute"]["catheter_insertion_mm"] = 10.0
+    assert L.target_axes(step, st)["catheter_insertion_mm"] == pytest.approx(20.0)
+
+
+def test_whether_the_tip_can_be_seen_is_judged_on_the_axes_sent():
+    """Step targets below the start configuration are sent at it (both tools at 0: the wire
+    inside the catheter); the tip is not looked for there, though the targets themselves
+    (wire -2, catheter -10) would leave 8 mm of wire out."""
+    clock, robot, seen_axes = Clock(), FakeRobot(), []
+    plan = straight_plan(n=3)
+    plan["execution"] = {"follow_gap_mm": 8.0}
+    plan["steps"][0]["absolute"].update(guidewire_insertion_mm=-2.0, catheter_insertion_mm=-10.0)
+
+    def observable(px, axes):
+        seen_axes.append(dict(axes))
+        return axes["guidewire_insertion_mm"] - axes["catheter_insertion_mm"] >= 8.0
+
+    loop = make_loop(robot, TipFollowsInsertion(robot, clock, visible=lambda i: i > 1), clock,
+                     plan=plan)
+    loop.observable = observable
+    loop.run()
+    assert seen_axes[0]["guidewire_insertion_mm"] == seen_axes[0]["catheter_insertion_mm"] == 0
+    assert "not observable" in loop.decisions[0]["reason"]
 
 
 def test_roll_offsets_are_taken_back_by_whole_turns_beyond_the_wrap():
