@@ -63,8 +63,9 @@ ROBOT_FAULT = "robot_fault"
 USER_INTERRUPT = "user_interrupt"
 PLAN_FAILED = "plan_failed"
 STEPS_EXHAUSTED = "steps_exhausted"
+OVERFEED = "overfeed"
 STOP_REASONS = (GOAL, TIP_LOST, NO_FRAME, DEVIATION, ROBOT_FAULT, USER_INTERRUPT,
-                PLAN_FAILED, STEPS_EXHAUSTED)
+                PLAN_FAILED, STEPS_EXHAUSTED, OVERFEED)
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,10 @@ class LoopLimits:
                                    # instead of pushing on; replan once the retries are
                                    # spent, hold once the replans are too
     max_steps: int = 400           # commands sent, corrections included
+    max_overfeed_mm: float = 100.0  # no wire insertion sent this far beyond the route's full
+                                    # insertion (its last step's): hold, the extra length
+                                    # only buckles behind the tip (the twin's benchmark runs
+                                    # that reached the goal needed at most 65 mm)
     min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
                                    # the robot's travel starts there and it refuses below)
     park_within_mm: float = 40.0   # a tip that stalls this close to the route's end (along
@@ -776,6 +781,10 @@ class NavigationLoop:
                 return STEPS_EXHAUSTED, f"{st.commands} commands sent without reaching the goal"
             k = st.step + 1  # node the step should bring the tip to
             axes = target_axes(self.steps[st.step], st)
+            if (over := self._overfeed_mm(axes)) > lim.max_overfeed_mm:
+                return OVERFEED, (f"the next step would put the wire {over:.1f} mm beyond the "
+                                  f"route's full insertion (limit {lim.max_overfeed_mm:g} mm):"
+                                  " the extra length buckles behind the tip")
             self._command(axes, f"plan{st.replans}-step{st.step}-c{st.commands}", arrival)
             obs, dec = self._observe_until_decided(self.clock(), k, st.last_axes or axes)
             arrival = obs.arrival or self.wall()
@@ -824,6 +833,12 @@ class NavigationLoop:
                 if self.fresh_arrival is not None:
                     arrival, self.fresh_arrival = self.fresh_arrival, None
             self._stall_window(obs, dec, k)
+
+    def _overfeed_mm(self, axes: dict) -> float:
+        """mm: how far `axes` insert the wire beyond the plan's last step (base included)."""
+        end = self.steps[-1]["absolute"]["guidewire_insertion_mm"]
+        full = float(end) + self.state.base["guidewire_insertion_mm"]
+        return axes["guidewire_insertion_mm"] - full
 
     def _stall_window(self, obs: Observation, dec: Decision, k: int) -> None:
         """The window over which fed wire is compared with the tip's advance (stall_mm): it

@@ -168,6 +168,18 @@ def test_insertion_slip_is_corrected_by_extra_insertion_and_reaches_goal():
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
 
 
+def test_no_wire_is_sent_beyond_the_routes_full_insertion_plus_max_overfeed_mm():
+    """The slipping tip above needs the wire about 4 mm past the route's full 16 mm; with
+    2 mm allowed the loop holds before sending that step."""
+    clock, robot = Clock(), FakeRobot()
+    out = make_loop(robot, TipFollowsInsertion(robot, clock, gain=0.8), clock,
+                    correct_mm=0.5, replan_mm=3.0, corrections_per_step=3,
+                    max_overfeed_mm=2.0).run()
+    assert out.stop == L.OVERFEED and robot.held
+    assert "beyond the route's full insertion" in out.reason
+    assert max(m[1].guidewire_insertion_mm for m in robot.moves) <= 16.0 + 2.0
+
+
 def test_tip_lost_longer_than_limit_holds_with_reason():
     clock, robot = Clock(), FakeRobot()
     obs = TipFollowsInsertion(robot, clock, visible=lambda i: i < 2)
