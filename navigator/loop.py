@@ -497,8 +497,11 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                 return Decision("park", k, f"{stall}, {to_end:.1f} mm before the route's end: "
                                 "the catheter stays, the wire alone goes on", dev, short,
                                 lag_mm=short)
+        # only wire fed can be taken back: a tip seen behind where the window opened (the
+        # advance negative) gives back all of it, no more (the steps would end behind the start)
         return Decision("retry", k, f"{stall}: retract and rotate (attempt {state.retries + 1}"
-                        f" of {limits.max_retries})", dev, short, lag_mm=short, stall_mm=buckled)
+                        f" of {limits.max_retries})", dev, short, lag_mm=short,
+                        stall_mm=min(buckled, state.feed_mm))
     # a tip ahead is never pulled back (that loses the gained route): when it has passed
     # later nodes, the remaining steps are re-issued from there (skip)
     if short < -limits.skip_mm and path_px is not None and not last_step:

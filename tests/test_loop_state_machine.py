@@ -669,6 +669,27 @@ def test_a_stalled_tip_is_retracted_and_rotated_and_its_useless_insertion_taken_
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
 
 
+def test_a_stall_takes_back_at_most_the_wire_fed():
+    """The tip seen at z = 2 mm, 10 mm behind node 3: with the window opened at z = 0 and
+    9 mm fed, 7 mm only buckled the wire; opened at z = 8 (the tip now seen behind it) with
+    6 mm fed, 12 mm "buckled", but only the 6 mm fed can be taken back (more would pull
+    the remaining steps behind the start)."""
+    pts = L.node_centres(straight_plan(n=5))
+    tip = np.array([0.0, 0.0, 2.0])
+    obs = L.Observation(0.0, True, project(tip)[0], tip, 0, 0.0)
+
+    def stall(window_z, fed):
+        st = L.LoopState(window_arc_mm=window_z, feed_mm=fed)
+        return L.decide(obs, project(pts[3])[0], pts[3], pts, 3, MM_PER_PX,
+                        L.LoopLimits(stall_mm=5.0), st, 0.0, False, False, project(pts), 2.0)
+
+    dec = stall(0.0, 9.0)
+    assert dec.kind == "retry" and dec.stall_mm == pytest.approx(7.0)
+    dec = stall(8.0, 6.0)
+    assert dec.kind == "retry" and "advanced -6.0 mm" in dec.reason
+    assert dec.stall_mm == pytest.approx(6.0)
+
+
 def test_a_tip_that_never_advances_holds_once_the_retries_are_spent():
     """Without a planner to replan with, a stall after the retries holds."""
     clock, robot = Clock(), RollRobot()
