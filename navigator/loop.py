@@ -114,8 +114,8 @@ class LoopLimits:
     max_steps: int = 400           # commands sent, corrections included
     max_overfeed_mm: float = 100.0  # no wire insertion sent this far beyond the route's full
                                     # insertion (its last step's): hold, the extra length
-                                    # only buckles behind the tip (the twin's benchmark runs
-                                    # that reached the goal needed at most 65 mm)
+                                    # only buckles behind the tip (failed twin runs fed
+                                    # 138-165 mm beyond it; one reached the goal with 106)
     min_insertion_mm: float = 0.0  # no insertion target below this (the start configuration;
                                    # the robot's travel starts there and it refuses below)
     park_within_mm: float = 40.0   # a tip that stalls this close to the route's end (along
