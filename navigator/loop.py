@@ -692,9 +692,9 @@ class NavigationLoop:
                        self.state.replans, self.decisions, self.wall() - w0,
                        self.latencies_ms, self.replan_ms, self.state.commands)
 
-    def _command(self, axes: dict, move_id: str, arrival: float | None) -> None:
+    def _command(self, axes: dict, move_id: str, arrival: float | None) -> dict:
         """Send one target (split into moves of at most max_rotation_step_deg and
-        max_insertion_step_mm) and wait for each."""
+        max_insertion_step_mm) and wait for each; returns the axes sent (limits applied)."""
         from navigator.robot.base import AxisPositions
 
         st = self.state
@@ -709,7 +709,7 @@ class NavigationLoop:
         prev = st.last_axes or dict.fromkeys(AXES, 0.0)
         if all(abs(axes[a] - prev[a]) < 1e-6 for a in AXES) and st.last_axes is not None:
             self._emit("skipped", move_id=move_id, reason="same target as the last move")
-            return
+            return st.last_axes
         st.feed_mm += axes["guidewire_insertion_mm"] - prev["guidewire_insertion_mm"]
         turn = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_deg"))
         push = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_mm"))
@@ -725,6 +725,7 @@ class NavigationLoop:
             self.idle()
             self.robot.wait_idle(self.limits.move_timeout_s)
         st.last_axes = dict(axes)
+        return st.last_axes
 
     def _observe_until_decided(self, t_cmd: float, k: int,
                                axes: dict) -> tuple[Observation, Decision]:
@@ -788,8 +789,9 @@ class NavigationLoop:
                 return OVERFEED, (f"the next step would put the wire {over:.1f} mm beyond the "
                                   f"route's full insertion (limit {lim.max_overfeed_mm:g} mm):"
                                   " the extra length buckles behind the tip")
-            self._command(axes, f"plan{st.replans}-step{st.step}-c{st.commands}", arrival)
-            obs, dec = self._observe_until_decided(self.clock(), k, st.last_axes or axes)
+            sent = self._command(axes, f"plan{st.replans}-step{st.step}-c{st.commands}",
+                                 arrival)
+            obs, dec = self._observe_until_decided(self.clock(), k, sent)
             arrival = obs.arrival or self.wall()
             if dec.kind in ("goal", "hold"):
                 return dec.stop, dec.reason
@@ -806,7 +808,7 @@ class NavigationLoop:
             elif dec.kind == "look":
                 self._look(axes)  # the next pass sends the same step, turned
             elif dec.kind == "park":  # from this step on the wire alone goes on
-                st.catheter_parked_mm = (st.last_axes or axes)["catheter_insertion_mm"]
+                st.catheter_parked_mm = sent["catheter_insertion_mm"]
                 self._emit("park", catheter_insertion_mm=st.catheter_parked_mm)
             elif dec.kind == "retry":
                 st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
