@@ -13,9 +13,10 @@ What the tip is compared with (all in the image, mm at the isocentre):
   a half width of the vessel radius + lumen_margin_mm. The contacts hug one wall (the arch's
   inner side) while the tools ride the other; a tip in the corridor is in the right vessel.
 - its place along the projected path near node k: behind by more than correct_mm is
-  corrected by inserting more (once per step, up to final_corrections at the last step);
+  corrected by inserting more (once per step, up to final_corrections at the last step,
+  where a tip past the route's end is pulled back);
   ahead by more than skip_mm, the remaining steps resume from the node it has reached
-  (skip); it is never pulled back for being ahead.
+  (skip); short of the route's end it is never pulled back for being ahead.
 Leaving the corridor starts a closed-loop roll search (retry), and so does a tip whose
 back-projection lies in a wrong branch, wrong_branch_mm outside the route's 3D corridor
 (its image may still lie in the corridor): both tools are pulled back behind the last step
@@ -111,7 +112,8 @@ class LoopLimits:
                                    # caught, the wire buckling behind it): retract and rotate
                                    # instead of pushing on; replan once the retries are
                                    # spent, hold once the replans are too
-    max_steps: int = 400           # commands sent, corrections included
+    max_steps: int = 500           # commands sent, corrections included (400 held 7 of 180
+                                   # benchmark runs; 3 of them reach the goal by 484)
     max_overfeed_mm: float = 100.0  # no wire insertion sent this far beyond the route's full
                                     # insertion (its last step's): hold, the extra length
                                     # only buckles behind the tip (failed twin runs fed
@@ -356,6 +358,35 @@ def along_path_shortfall_px(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> 
     return s_k - s_tip
 
 
+def _end_direction(path: np.ndarray) -> np.ndarray | None:
+    """(2,) unit direction of a polyline's (N,2) last segment; None without one."""
+    if len(path) < 2:
+        return None
+    d = path[-1] - path[-2]
+    n = float(np.linalg.norm(d))
+    return d / n if n > 1e-9 else None
+
+
+def past_end_mm(tip_px: np.ndarray, path_px: np.ndarray, mm_per_px: float) -> float:
+    """mm at the isocentre the tip (2,) px lies beyond the projected route's end, along its
+    last segment (path_px (N,2)); <= 0: not past it (the polyline's own measures stop there)."""
+    P = np.asarray(path_px, float)
+    u = _end_direction(P)
+    return 0.0 if u is None else float(np.dot(np.asarray(tip_px, float) - P[-1], u)) * mm_per_px
+
+
+def extended_route(path_px: np.ndarray, radius_mm, extra_px: float):
+    """(path (N+1,2) px, radii (N+1,) mm): the projected route `path_px` (N,2) and its radii
+    (per node or one for all) with the last segment carried on `extra_px` beyond its end at
+    the last node's radius; unchanged when extra_px is 0 or the route has no segment."""
+    P = np.asarray(path_px, float)
+    r = np.broadcast_to(np.asarray(radius_mm, float), (len(P),))
+    u = _end_direction(P)
+    if extra_px <= 0 or u is None:
+        return P, r
+    return np.vstack([P, P[-1] + u * extra_px]), np.append(r, r[-1])
+
+
 def tip_arc_mm(path_px: np.ndarray, k: int, lag_mm: float, mm_per_px: float) -> float:
     """The tip's place along the projected route (mm from its first node): node k's arc
     length less the tip's lag behind it."""
@@ -428,7 +459,9 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     A tip on schedule but more than align_mm (and at most the vessel's diameter + the
     lumen margin) across the route from the step's planned wall contact (`contact_px` (2,)
     px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm is aligned (turned
-    onto that wall), once per step."""
+    onto that wall), once per step. At the last step a tip more than goal_mm past the
+    route's end (`past_end_mm`; the corridor carried on along the last segment) is pulled
+    back by a damped part of the overshoot."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
@@ -451,10 +484,13 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     if at_goal and to_end <= limits.goal_mm:
         return Decision("goal", k, "tip inside the goal region", stop=GOAL)
     dev = deviation_mm(obs.tip_px, expected_px, mm_per_px)
+    beyond = 0.0  # mm past the route's end, at the last step
     if path_px is not None:  # in the image: immune to the depth ambiguity of one view
         short = along_path_shortfall_px(obs.tip_px, path_px, k) * mm_per_px
-        excess, side, tol = corridor_excess_mm(obs.tip_px, path_px, radius_mm, mm_per_px,
-                                               limits)
+        beyond = past_end_mm(obs.tip_px, path_px, mm_per_px) if last_step else 0.0
+        # past the end, the target vessel goes on: so does the corridor, along the last segment
+        cor, rad = extended_route(path_px, radius_mm, max(beyond, 0.0) / mm_per_px)
+        excess, side, tol = corridor_excess_mm(obs.tip_px, cor, rad, mm_per_px, limits)
     else:
         short = (along_path_shortfall_mm(obs.tip_mm, points, k)
                  if obs.tip_mm is not None else 0.0)
@@ -510,9 +546,14 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
             return Decision("skip", k, f"tip {-short:.2f} mm ahead of node {k} along the path: "
                             f"continue from node {j}", dev, short, node=j)
     budget = limits.final_corrections if last_step else limits.corrections_per_step
-    if short > limits.correct_mm and state.step_corrections < budget:
+    past = beyond > limits.goal_mm
+    if (past or short > limits.correct_mm) and state.step_corrections < budget:
         if state.corrections >= limits.max_corrections:
             return Decision("hold", k, "too many corrections", dev, short, stop=DEVIATION)
+        if past:  # the goal behind the tip: the one place a tip is pulled back
+            back = float(min(limits.correction_gain * beyond, limits.max_correction_mm))
+            return Decision("correct", k, f"tip {beyond:.2f} mm past the route's end: pull "
+                            f"the wire back {back:.2f} mm", dev, -back, lag_mm=-beyond)
         lag = short
         short = float(np.clip(limits.correction_gain * short, -limits.max_correction_mm,
                               limits.max_correction_mm))
@@ -848,9 +889,11 @@ class NavigationLoop:
     def _stall_window(self, obs: Observation, dec: Decision, k: int) -> None:
         """The window over which fed wire is compared with the tip's advance (stall_mm): it
         restarts wherever the tip is seen on schedule or has skipped ahead, and closes on a
-        retry, replan, look or park (reopened at the next tip seen)."""
+        retry, replan, look or park (reopened at the next tip seen). An alignment keeps it:
+        it turns the tools in place, and a wire buckling behind a caught tip must not have
+        its fed length forgotten at every turn."""
         st = self.state
-        if dec.kind in ("retry", "replan", "look", "park", "align"):
+        if dec.kind in ("retry", "replan", "look", "park"):
             st.window_arc_mm, st.feed_mm = float("nan"), 0.0
             return
         on_time = dec.kind == "continue" and abs(dec.shortfall_mm) <= self.limits.correct_mm

@@ -172,3 +172,23 @@ def test_a_retry_searches_the_rolls_from_the_roll_before_the_alignments():
     assert next(e for e in events if e["type"] == "align")["roll_offset_deg"] == 240.0
     retry = next(e for e in events if e["type"] == "retry")
     assert retry["roll_offset_deg"] == L.RETRY_ROLLS_DEG[0]  # not 240 + 15
+
+
+def test_a_wire_buckling_behind_a_caught_tip_is_caught_though_the_loop_aligns_at_each_step():
+    """The tip caught at z = 6 mm on the far wall (every roll keeps it there): each step is
+    corrected and aligned, and the wire fed behind the tip still adds up to a stall (an
+    alignment used to forget the length fed: the wire was pushed on to the route's end)."""
+    from test_loop_state_machine import CaughtTip, RollRobot
+
+    clock, robot = Clock(), RollRobot()
+    obs = CaughtTip(robot, clock, lateral_mm=-WALL_MM)
+    obs.stop_mm = 6.0
+    lim = L.LoopLimits(correct_mm=0.5, stall_mm=15.0, max_retries=0, max_steps=300)
+    out = L.NavigationLoop(robot, obs, wall_plan(n=14), project, MM_PER_PX,
+                           at_goal=lambda tip_mm, px: False, clock=clock, limits=lim).run()
+    kinds = [d["kind"] for d in out.decisions]
+    assert kinds.count("align") >= 2, "the scenario must align at more than one step"
+    assert out.stop == L.DEVIATION and "tip stalls" in out.reason, out.reason
+    # stopped within a stall's length, one step and one correction of where it caught
+    fed = max(m[1].guidewire_insertion_mm for m in robot.moves) - obs.stop_mm
+    assert fed < lim.stall_mm + 4.0 + lim.max_correction_mm

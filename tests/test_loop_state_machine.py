@@ -621,6 +621,29 @@ def test_last_step_keeps_correcting_a_lagging_tip_up_to_the_final_budget():
     assert 1 < len(finals) <= L.LoopLimits().final_corrections
 
 
+def test_a_tip_past_the_routes_end_at_the_last_step_is_pulled_back_to_the_goal():
+    """The tip runs 25% ahead of the insertion: after the last step it lies 4 mm past the
+    route's end (the goal behind it). The loop pulls the wire back instead of holding with
+    the steps exhausted, and only there: no step before was pulled back."""
+    clock, robot = Clock(), FakeRobot()
+    out = make_loop(robot, TipFollowsInsertion(robot, clock, gain=1.25), clock,
+                    goal_mm=0.3).run()
+    assert out.stop == L.GOAL, out.reason
+    backs = [d for d in out.decisions if d["kind"] == "correct" and d["shortfall_mm"] < 0]
+    assert backs and all("past the route's end" in d["reason"] for d in backs)
+    assert backs[0]["shortfall_mm"] == pytest.approx(-0.6 * 4.0, abs=1e-6)  # the gain's part
+    ins = [m[1].guidewire_insertion_mm for m in robot.moves]
+    assert ins[:4] == pytest.approx([4.0, 8.0, 12.0, 16.0]) and ins[-1] < 16.0
+    assert all(d["step"] == 4 for d in backs)
+
+
+def test_past_end_is_measured_along_the_last_segment_beyond_its_end():
+    path = project(np.array([[0.0, 0, 0], [0, 0, 4], [0, 0, 8]]))
+    assert L.past_end_mm(project([0.0, 0, 11])[0], path, MM_PER_PX) == pytest.approx(3.0)
+    assert L.past_end_mm(project([1.0, 0, 8])[0], path, MM_PER_PX) == pytest.approx(0.0)
+    assert L.past_end_mm(project([0.0, 0, 6])[0], path, MM_PER_PX) == pytest.approx(-2.0)
+
+
 def test_a_tip_hidden_along_the_beam_is_shown_by_turning_the_wire_before_holding():
     """Past z = 6 mm the tip is only visible with the wire turned by +90 deg: the loop turns
     it (a 'look') instead of holding on a lost tip, and reaches the goal."""
