@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from navigator import loop as L
-from test_loop_state_machine import (MM_PER_PX, Clock, FakeRobot, TipFollowsInsertion, project,
-                                     straight_plan)
+from test_loop_state_machine import (MM_PER_PX, CaughtTip, Clock, FakeRobot, RollRobot,
+                                     TipFollowsInsertion, project, straight_plan)
 
 WALL_MM = 3.0  # the planned contacts lie on the wall at x = +3 mm, the lumen centre at x = 0
 
@@ -178,8 +178,6 @@ def test_a_wire_buckling_behind_a_caught_tip_is_caught_though_the_loop_aligns_at
     """The tip caught at z = 6 mm on the far wall (every roll keeps it there): each step is
     corrected and aligned, and the wire fed behind the tip still adds up to a stall (an
     alignment used to forget the length fed: the wire was pushed on to the route's end)."""
-    from test_loop_state_machine import CaughtTip, RollRobot
-
     clock, robot = Clock(), RollRobot()
     obs = CaughtTip(robot, clock, lateral_mm=-WALL_MM)
     obs.stop_mm = 6.0
