@@ -467,6 +467,12 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
             return Decision("hold", k, f"no frame for {now - state.last_frame:.2f} s"
                             f" ({obs.event or 'timeout'})", stop=NO_FRAME)
+        if obs.meta.get("folded"):  # the fold's apex would pass for the tip: pull it back
+            fold = "wire folded back on itself (its image loops at the tip)"
+            if state.retries < limits.max_retries:
+                return Decision("retry", k, f"{fold}: retract and rotate (attempt "
+                                f"{state.retries + 1} of {limits.max_retries})")
+            return Decision("hold", k, f"{fold} after {state.retries} retries", stop=DEVIATION)
         if lost_for > limits.tip_lost_s:
             if state.lost_at_edge and state.retries < limits.max_retries:
                 return Decision("retry", k, f"tip not seen for {lost_for:.2f} s, last seen at "

@@ -75,7 +75,7 @@ class Perception:
         return item
 
     def observe(self, after: float) -> Observation:
-        from navigator.imaging.segment import AT_BORDER, segment_wire
+        from navigator.imaging.segment import AT_BORDER, FOLDED, segment_wire
         from navigator.imaging.sources import SourceEvent
         from navigator.registration import back_project
 
@@ -120,6 +120,7 @@ class Perception:
         return Observation(frame.timestamp, found, tip_px, tip_mm, index, arrival,
                            meta={"timings": timings, "track": track.status,
                                  "reason": det.reason, "at_border": det.reason == AT_BORDER,
+                                 "folded": det.reason.startswith(FOLDED),
                                  "tip_from": None if not found else
                                  ("wire" if det.found else "catheter_end")})
 

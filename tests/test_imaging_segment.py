@@ -228,3 +228,52 @@ def test_fused_kernels_match_the_reference_filters():
     want = np.zeros_like(g)
     want[2:-2, 2:-2] = np.maximum(best - g[2:-2, 2:-2], 0)
     assert np.allclose(ridge_response(g), want, atol=1e-6)
+
+
+
+def _folded_wire(catheter, carm, straight_mm, r_mm, fold):
+    """(N, 3) guidewire: `straight_mm` straight beyond the catheter's tip, then (fold) a half
+    circle of radius r_mm across the beam and straight back to touch the wire 2 mm beyond
+    the catheter's tip, the true tip there (a loop in the image); unfolded, the same length
+    straight on."""
+    t = catheter[-1] - catheter[-4]
+    t /= np.linalg.norm(t)
+    side = np.cross(t, carm.basis[2])
+    side /= np.linalg.norm(side)
+    leg = catheter[-1] + np.arange(0.5, straight_mm + 1e-9, 0.5)[:, None] * t
+    if not fold:
+        s = np.arange(straight_mm + 0.5, 2 * straight_mm + np.pi * r_mm, 0.5)
+        return np.vstack([catheter, leg, catheter[-1] + s[:, None] * t])
+    th = np.radians(np.arange(5.0, 180.0 + 1e-9, 5.0))
+    arc = leg[-1] + r_mm * (np.sin(th)[:, None] * t + (1 - np.cos(th))[:, None] * side)
+    end = catheter[-1] + 2.0 * t + 0.3 * side
+    u = np.linspace(0.0, 1.0, int(np.linalg.norm(end - arc[-1]) / 0.5) + 2)[1:, None]
+    return np.vstack([catheter, leg, arc, arc[-1] + u * (end - arc[-1])])
+
+
+@pytest.mark.parametrize("radii,insertion,noise", [
+    ((WIRE_014, CATH_5F), 260, "low"),
+    ((WIRE_035, CATH_6F), 240, "medium"),
+    ((WIRE_035, CATH_6F), 280, "high"),
+])
+def test_a_wire_folded_back_on_itself_is_not_taken_for_a_wire_ending_at_the_fold(classic, radii,
+                                                                                  insertion, noise):
+    # 12 mm of wire beyond the catheter folded back to it: the wire's path ends at the
+    # fold's apex, 11-13 mm from the true tip (which the code before took for the tip); the
+    # segmenter says the wire is folded instead
+    from navigator.imaging.render import render_frame
+    from navigator.imaging.segment import FOLDED
+
+    an, carm, _ = classic
+    pose = scenes.tool_pose(scenes.phantom_wire_path("classic", "LCCA"), insertion, gap_mm=0.0)
+    gw = _folded_wire(pose.catheter, carm, 12.0, 2.5, fold=True)
+    img, truth = render_frame(an, carm, gw, pose.catheter, *radii, noise=noise, seed=3)
+    assert truth.tip_visible
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert not det.found and det.reason.startswith(FOLDED), det.reason
+    # the same length of wire unfolded: its tip is found
+    gw = _folded_wire(pose.catheter, carm, 12.0, 2.5, fold=False)
+    img, truth = render_frame(an, carm, gw, pose.catheter, *radii, noise=noise, seed=3)
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert det.found, det.reason
+    assert _err_mm(det, truth, carm) < 0.5

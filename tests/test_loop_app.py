@@ -364,6 +364,42 @@ def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_
         assert np.linalg.norm(second.tip_px - [600, 500]) < 8.0
 
 
+
+def _folded_frame(fold: bool) -> np.ndarray:
+    """A catheter-wide line ending at (500, 600) and a thin wire beyond it: folded, 7 mm up,
+    a half circle and back down to touch the catheter's end; else 35 mm straight up."""
+    import cv2
+
+    a = np.full((1024, 1024), 180, np.uint8)
+    cv2.line(a, (300, 900), (500, 600), 70, 10, cv2.LINE_AA)
+    th = np.linspace(np.pi, 0.0, 30)
+    arc = np.stack([515 + 15 * np.cos(th), 530 - 15 * np.sin(th)], axis=1)
+    pts = (np.vstack([[[500, 600], [500, 530]], arc, [[530, 570], [502, 592]]]) if fold
+           else np.array([[500, 600], [500, 430]]))
+    cv2.polylines(a, [np.round(pts).astype(np.int32)], False, 70, 3, cv2.LINE_AA)
+    noise = np.random.default_rng(0).normal(0, 2, a.shape)
+    return np.clip(cv2.GaussianBlur(a, (0, 0), 1.0) + noise, 0, 255).astype(np.uint8)
+
+
+def test_perception_reports_a_folded_wire_as_folded_not_as_a_tip_at_the_fold():
+    from navigator.imaging.sources import Frame
+    from navigator.perception import Perception
+
+    frames = iter([Frame(0.1, _folded_frame(False), {"index": 0}),
+                   Frame(0.2, _folded_frame(True), {"index": 1})])
+
+    class Feed:
+        def read(self, timeout_s=1.0):
+            return next(frames)
+
+    tube = straight_tube(60.0, 5.0, 400)
+    p = Perception(Feed(), load_carm(), Registration(np.eye(3), np.zeros(3)), tube)
+    straight = p.observe(0.0)
+    assert straight.found and not straight.meta["folded"]
+    folded = p.observe(0.15)  # after a motion: the tracker's gate would pass the fold's apex
+    assert not folded.found and folded.meta["folded"]
+    assert "folded" in folded.meta["reason"]
+
 def test_when_none_of_the_first_seeds_stays_in_the_lumen_more_are_tried(monkeypatch):
     """None of the first 4 seeds stays in the lumen (as bovine RCCA seed 32's did on the
     machine of 2026-12-12): more are tried until one does, and it is kept. Replans

@@ -902,6 +902,41 @@ def test_a_tip_lost_at_the_image_border_is_retracted_not_turned_in_place():
     assert any("image border" in d["reason"] for d in out.decisions if d["kind"] == "retry")
 
 
+
+class FoldsUnlessTurned(TipFollowsInsertion):
+    """Past z = 10 mm the wire folds back on itself (perception reports no tip, "folded")
+    unless it is rolled by `free` deg."""
+
+    free = 15.0
+
+    def observe(self, after):
+        obs = super().observe(after)
+        if self.robot.insertion > 10.0 and (self.free is None
+                                            or abs(self.robot.rotation - self.free) > 1e-6):
+            return L.Observation(obs.timestamp, False, frame_index=obs.frame_index,
+                                 arrival=obs.arrival, meta={"folded": True})
+        return obs
+
+
+def test_a_folded_wire_is_retracted_and_rotated_at_once_not_coasted_on():
+    clock, robot = Clock(), RollRobot()
+    out = make_loop(robot, FoldsUnlessTurned(robot, clock), clock, tip_lost_s=0.3).run()
+    kinds = [d["kind"] for d in out.decisions]
+    assert out.stop == L.GOAL
+    assert "look" not in kinds and kinds.count("retry") == 1
+    assert "folded" in next(d["reason"] for d in out.decisions if d["kind"] == "retry")
+    assert len({m[0] for m in robot.moves}) == len(robot.moves)
+
+
+def test_a_wire_that_stays_folded_holds_once_the_retries_are_spent():
+    clock, robot = Clock(), RollRobot()
+    obs = FoldsUnlessTurned(robot, clock)
+    obs.free = None
+    out = make_loop(robot, obs, clock, tip_lost_s=0.3, max_retries=3).run()
+    assert out.stop == L.DEVIATION and robot.held
+    assert "folded" in out.reason and "after 3 retries" in out.reason
+    assert [d["kind"] for d in out.decisions].count("retry") == 3
+
 def test_a_tip_in_a_wrong_branch_is_off_the_route_though_its_image_is_in_the_corridor():
     """Branches sharing an ostium overlap in one view: the back-projected tip's 3D excess
     (`wrong_branch_mm`) makes it a retry, then a replan, then a hold, like a tip beside

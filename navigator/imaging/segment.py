@@ -68,10 +68,15 @@ class SegmentParams:
     trim_fraction: float = 0.4      # path ends weaker than this fraction of their neighbourhood: cut
     catheter_max_mm: float = 2.4    # widest catheter expected (7 F): the background lies beyond
     profile_half_full: float = 14.0 # lateral profile half-length (full-res px)
+    fold_min_area_mm2: float = 2.0  # a loop of the tool's skeleton enclosing this much ...
+    fold_max_area_mm2: float = 300.0  # ... at most (a fold of a few cm of wire) ...
+    fold_near_mm: float = 1.5       # ... whose rim the tip lies on: the wire is folded back
+                                    # on itself and its apex, not its tip, ends the path
 
 
 AT_BORDER = "tip at the image border"  # not found: the wire runs into the image's edge
 CATHETER_ONLY = "only catheter visible"  # the reasons for a tool seen without its wire
+FOLDED = "wire folded back on itself"  # not found: the path ends at a loop's apex
 
 
 @dataclass(frozen=True)
@@ -638,9 +643,37 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
         # the longest skeleton path may have missed the wire where the tool lies over itself
         det = _best_branch(det, grey, skel, path_rc, (x0, y0), (sx, sy), mm_per_px, work_mmpp,
                            prior_tip_px, p, mean_z, timings)
+    if det.found:
+        tip_box = (det.tip_px + 0.5) * (sx, sy) - 0.5 - (x0, y0)
+        area = _loop_at(skel, tip_box, p.fold_near_mm / work_mmpp,
+                        p.fold_max_area_mm2 / work_mmpp ** 2)
+        if area * work_mmpp ** 2 >= p.fold_min_area_mm2:
+            det = _not_found(f"{FOLDED} (a loop of {area * work_mmpp ** 2:.0f} mm^2 at the "
+                             "detected tip: its apex, not the tip)", timings, mean_z, det.tool_px)
     timings["refine"] = (time.perf_counter() - t3) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return det
+
+
+def _loop_at(skel: np.ndarray, xy: np.ndarray, near: float, max_area: float) -> int:
+    """Area (px) of the largest hole of the skeleton `skel` (H, W) bool, at most max_area px
+    (a small cycle: the wire folded back on itself), that the point xy (2,) (x, y) lies on
+    the rim of: within `near` px of it lie both that hole and the outside (a tip inside a
+    large loop of the tool sees only the hole); 0 when there is none."""
+    bg = np.pad(~skel, 1, constant_values=True).astype(np.uint8)
+    _n, lab, stats, _ = cv2.connectedComponentsWithStats(bg, connectivity=4, ltype=cv2.CV_32S)
+    h, w = bg.shape
+    x, y = int(round(xy[0])) + 1, int(round(xy[1])) + 1
+    r = int(np.ceil(near)) + 1
+    y0, x0 = max(0, y - r), max(0, x - r)
+    win = lab[y0: y + r + 1, x0: x + r + 1]
+    yy, xx = np.mgrid[y0: y0 + win.shape[0], x0: x0 + win.shape[1]]
+    seen = np.unique(win[((xx - x) ** 2 + (yy - y) ** 2 <= near ** 2) & (win > 0)])
+    outside = lab[0, 0]
+    if outside not in seen:
+        return 0
+    holes = [int(stats[c, cv2.CC_STAT_AREA]) for c in seen if c != outside]
+    return max([a for a in holes if a <= max_area], default=0)
 
 
 def _best_branch(det, grey, skel, path_rc, off, scale, mm_per_px, work_mmpp, prior, p, score, timings):
