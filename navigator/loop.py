@@ -31,7 +31,9 @@ catheter comes CATHETER_LEAD_MM closer behind the wire. A tip that does not adva
 wire fed (stall_mm) is retried the same way, its useless insertion taken back, except within
 park_within_mm of the route's end: there the following catheter stays where it is and the
 wire alone goes on (park; both pushed together buckle in the arch). At most
-max_blind_steps steps in a row run without seeing the tip. A tip on schedule in a narrow
+max_blind_steps steps in a row run without seeing the tip. A wire the segmenter sees folded
+back on itself (obs.meta["folded"]: its path ends at the fold's apex) is retried at once,
+and held on once the retries are spent. A tip on schedule in a narrow
 vessel (radius <= align_radius_mm) but more than align_mm across the route from the step's
 planned wall contact (the paper's tracking error) is aligned: both tools are turned in
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
@@ -210,6 +212,8 @@ class LoopState:
     exposed_mm: float = 0.0        # ... but never nearer the wire's tip than this
                                    # (LoopLimits.min_exposed_mm)
     catheter_parked_mm: float = float("nan")  # a parked catheter's insertion (nan: it follows)
+    catheter_slack_mm: float = 0.0  # a following catheter this much further back: where a
+                                    # park left it (the wire's corrections since, not its)
     aligns: int = 0                # roll alignments onto the planned wall so far
     align_offset_deg: float = 0.0  # the part of roll_offset_deg the alignments turned
     step_aligns: int = 0           # ... at the current step
@@ -461,7 +465,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm is aligned (turned
     onto that wall), once per step. At the last step a tip more than goal_mm past the
     route's end (`past_end_mm`; the corridor carried on along the last segment) is pulled
-    back by a damped part of the overshoot."""
+    back by a damped part of the overshoot. A wire seen folded (obs.meta["folded"]) is
+    retried, held once the retries are spent."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
@@ -597,7 +602,7 @@ def target_axes(step: dict, state: LoopState) -> dict:
     out = {a: float(step["absolute"][a]) + state.base[a] for a in AXES}
     out["guidewire_insertion_mm"] += state.insertion_offset_mm
     if state.catheter_follows:  # but never behind the start configuration
-        cath = out["catheter_insertion_mm"] + state.insertion_offset_mm
+        cath = out["catheter_insertion_mm"] + state.insertion_offset_mm - state.catheter_slack_mm
         # nor, for the retries' lead or that floor, nearer the wire's tip than exposed_mm
         # (a tip inside the catheter cannot be seen): the plan's own gap is the plan's
         most = max(cath, out["guidewire_insertion_mm"] - state.exposed_mm)
@@ -684,6 +689,7 @@ class NavigationLoop:
         # yet, and its roll search starts afresh
         self.state.good_step, self.state.trouble_step, self.state.retries = -1, -1, 0
         self.state.catheter_parked_mm = float("nan")
+        self.state.catheter_slack_mm = 0.0  # a new plan's base puts the catheter where it is
         self.points = node_centres(plan)
         self.contacts = node_points(plan)
         self.contacts_px = np.asarray(self.project(self.contacts), float)
@@ -962,6 +968,18 @@ class NavigationLoop:
         return beside_contact_mm(np.asarray(tip_px, float), self.contacts_px[k], self.points_px,
                                  k, self.mm_per_px)
 
+    def _unpark(self) -> None:
+        """A parked catheter follows the wire again from where it was parked: the wire's
+        corrections since the park are not its own (else it would jump ahead by all of them,
+        even on a pull-back)."""
+        st = self.state
+        if np.isfinite(st.catheter_parked_mm) and st.catheter_follows:
+            plan = float(self.steps[min(st.step, len(self.steps) - 1)]["absolute"]
+                         ["catheter_insertion_mm"]) + st.base["catheter_insertion_mm"]
+            st.catheter_slack_mm += max(0.0, plan + st.insertion_offset_mm
+                                        - st.catheter_slack_mm - st.catheter_parked_mm)
+        st.catheter_parked_mm = float("nan")
+
     def _back_axes(self, axes: dict) -> dict:
         """The target `retract_mm` behind the last step whose tip was in the route (both
         tools when the catheter follows), at the rolls the tools have now."""
@@ -972,9 +990,10 @@ class NavigationLoop:
         if st.catheter_follows:
             back["catheter_insertion_mm"] = max(back["catheter_insertion_mm"] - lim.retract_mm,
                                                 st.catheter_floor_mm, floor)
-        back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],
-                                            back["guidewire_insertion_mm"])
         prev = st.last_axes or axes
+        back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],  # a pull-back
+                                            back["guidewire_insertion_mm"],  # pushes nothing
+                                            prev["catheter_insertion_mm"])
         for a in ("guidewire_rotation_deg", "catheter_rotation_deg"):
             back[a] = prev[a]
         return back
@@ -986,7 +1005,7 @@ class NavigationLoop:
         after each: the first roll whose tip stays in the route past the trouble step is kept
         (the retries count restarts there)."""
         st, lim = self.state, self.limits
-        st.catheter_parked_mm = float("nan")  # both tools are pulled back: it follows again
+        self._unpark()  # both tools are pulled back: it follows again, from where it stands
         # pulled back out of where it was aligned: the search turns from the roll before
         st.roll_offset_deg = wrap_roll(st.roll_offset_deg - st.align_offset_deg)
         st.align_offset_deg = 0.0

@@ -29,6 +29,10 @@ Classical pipeline (budget: a few ms per 1024 x 1024 frame, one core):
    A tip within a profile's reach of the border is kept only when the wire visibly ends:
    the wire-to-background step along its axis, measured inside the image, is at least half
    the wire's lateral depth.
+6. a wire folded back on itself: its path runs up one leg and ends at the fold's apex, the
+   true tip lying back near the catheter. A small hole of the skeleton (2-300 mm^2) whose
+   rim the detected tip lies on (both the hole and the outside within 1.5 mm of it; a tip
+   inside a large loop of the tool sees only the hole) -> "not found" (FOLDED).
 Pixels are (col, row) of the input image.
 """
 
@@ -659,15 +663,20 @@ def _loop_at(skel: np.ndarray, xy: np.ndarray, near: float, max_area: float) -> 
     """Area (px) of the largest hole of the skeleton `skel` (H, W) bool, at most max_area px
     (a small cycle: the wire folded back on itself), that the point xy (2,) (x, y) lies on
     the rim of: within `near` px of it lie both that hole and the outside (a tip inside a
-    large loop of the tool sees only the hole); 0 when there is none."""
-    bg = np.pad(~skel, 1, constant_values=True).astype(np.uint8)
-    _n, lab, stats, _ = cv2.connectedComponentsWithStats(bg, connectivity=4, ltype=cv2.CV_32S)
-    h, w = bg.shape
-    x, y = int(round(xy[0])) + 1, int(round(xy[1])) + 1
+    large loop of the tool sees only the hole); 0 when there is none. Only a window of
+    2 sqrt(max_area) px either side of xy is labelled: a hole reaching beyond it counts as
+    outside."""
+    x, y = int(round(xy[0])), int(round(xy[1]))
+    half = int(np.ceil(2.0 * np.sqrt(max_area)))  # room for a long, narrow fold
+    y0, x0 = max(0, y - half), max(0, x - half)
+    bg = np.pad(~skel[y0: y + half + 1, x0: x + half + 1], 1, constant_values=True)
+    _n, lab, stats, _ = cv2.connectedComponentsWithStats(bg.astype(np.uint8), connectivity=4,
+                                                         ltype=cv2.CV_32S)
+    x, y = x - x0 + 1, y - y0 + 1
     r = int(np.ceil(near)) + 1
-    y0, x0 = max(0, y - r), max(0, x - r)
-    win = lab[y0: y + r + 1, x0: x + r + 1]
-    yy, xx = np.mgrid[y0: y0 + win.shape[0], x0: x0 + win.shape[1]]
+    win = lab[max(0, y - r): y + r + 1, max(0, x - r): x + r + 1]
+    yy, xx = np.mgrid[max(0, y - r): max(0, y - r) + win.shape[0],
+                      max(0, x - r): max(0, x - r) + win.shape[1]]
     seen = np.unique(win[((xx - x) ** 2 + (yy - y) ** 2 <= near ** 2) & (win > 0)])
     outside = lab[0, 0]
     if outside not in seen:
