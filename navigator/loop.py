@@ -33,9 +33,10 @@ park_within_mm of the route's end: there the following catheter stays where it i
 wire alone goes on (park; both pushed together buckle in the arch). At most
 max_blind_steps steps in a row run without seeing the tip. A wire the segmenter sees folded
 back on itself (obs.meta["folded"]: its path ends at the fold's apex) is retried at once,
-and held on once the retries are spent. A tip on schedule in a narrow
-vessel (radius <= align_radius_mm) but more than align_mm across the route from the step's
-planned wall contact (the paper's tracking error) is aligned: both tools are turned in
+and held on once the retries are spent. A tip on schedule in a narrow vessel (radius <=
+align_radius_mm, clear of wrong branches' ostia by align_clear_mm) but more than align_mm
+across the route from the step's planned wall contact (the paper's tracking error) is
+aligned: both tools are turned in
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
 it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
@@ -137,6 +138,9 @@ class LoopLimits:
                                    # turned through ALIGN_ROLLS_DEG and kept at the roll that
                                    # brings the tip nearest the contact (once per step)
     max_aligns: int = 12           # alignments per run
+    align_clear_mm: float = 5.0    # ... and only where the node's lumen keeps this far from
+                                   # a wrong branch's wall (a turn in place beside its ostium
+                                   # can turn the tip into it: bovine LCCA 47)
     splice: bool = True            # a new plan keeps the old route behind its start
                                    # (`splice_plan`)
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
@@ -272,6 +276,14 @@ def node_radii_of(plan) -> np.ndarray | None:
     nodes = plan["nodes"] if isinstance(plan, dict) else plan.nodes
     r = [n.get("radius_mm") if isinstance(n, dict) else None for n in nodes]
     return None if any(v is None for v in r) else np.asarray(r, float)
+
+
+def node_clearances(plan) -> np.ndarray:
+    """(N,) mm each node's lumen keeps from a wrong branch's wall ("branch_clear_mm" of an
+    execution plan's node, see `navigator.app.branch_clearance`); inf where not given."""
+    nodes = plan["nodes"] if isinstance(plan, dict) else plan.nodes
+    c = [n.get("branch_clear_mm") if isinstance(n, dict) else None for n in nodes]
+    return np.array([np.inf if v is None else v for v in c], float)
 
 
 def plan_steps(plan) -> list[dict]:
@@ -448,7 +460,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
            path_px: np.ndarray | None = None, radius_mm: float | np.ndarray = 0.0,
            wrong_branch_mm: float = float("nan"),
-           contact_px: np.ndarray | None = None) -> Decision:
+           contact_px: np.ndarray | None = None, clear_mm: float = float("inf")) -> Decision:
     """The loop's decision after executing the step that should bring the tip to node k.
 
     "In the right vessel" is judged in the image against the corridor of the whole planned
@@ -462,7 +474,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     route's 3D corridor (`wrong_branch_excess_mm`), though its image is in the corridor.
     A tip on schedule but more than align_mm (and at most the vessel's diameter + the
     lumen margin) across the route from the step's planned wall contact (`contact_px` (2,)
-    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm is aligned (turned
+    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm, its lumen at least
+    align_clear_mm from a wrong branch's wall (`clear_mm`, node k's), is aligned (turned
     onto that wall), once per step. At the last step a tip more than goal_mm past the
     route's end (`past_end_mm`; the corridor carried on along the last segment) is pulled
     back by a damped part of the overshoot. A wire seen folded (obs.meta["folded"]) is
@@ -574,8 +587,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         off = beside_contact_mm(obs.tip_px, contact_px, path_px, k, mm_per_px)
         r_k = float(np.atleast_1d(radius_mm)[min(k, np.size(radius_mm) - 1)])
         beside = limits.align_mm < off <= 2.0 * r_k + limits.lumen_margin_mm  # on the far wall
-        if (beside and r_k <= limits.align_radius_mm and state.step_aligns == 0
-                and state.aligns < limits.max_aligns):
+        if (beside and r_k <= limits.align_radius_mm and clear_mm >= limits.align_clear_mm
+                and state.step_aligns == 0 and state.aligns < limits.max_aligns):
             return Decision("align", k, f"tip {off:.2f} mm beside the planned wall contact of "
                             f"node {k} (limit {limits.align_mm} mm): turn onto that wall",
                             dev, short)
@@ -693,6 +706,7 @@ class NavigationLoop:
         self.points = node_centres(plan)
         self.contacts = node_points(plan)
         self.contacts_px = np.asarray(self.project(self.contacts), float)
+        self.clear = node_clearances(plan)
         self.steps = plan_steps(plan)
         self.points_px = np.asarray(self.project(self.points), float)
         radii = node_radii_of(plan)
@@ -815,7 +829,8 @@ class NavigationLoop:
                                             self.radii, lim) if obs.found else float("nan"))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
                          self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
-                         self.points_px, self.radii, wrong, self.contacts_px[k])
+                         self.points_px, self.radii, wrong, self.contacts_px[k],
+                         self.clear[k])
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
