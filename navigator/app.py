@@ -414,49 +414,7 @@ def execution_plan(plan, rotation: str, zero_bend_direction, anatomy=None) -> di
         raise InputError(f"rotation {rotation!r}: use 'steered' or 'paper'")
     if anatomy is not None and d.get("target"):
         d = with_approach(d, anatomy)
-        clear = branch_clearance(anatomy, d["target"])
-        centres = np.array([n["centre"] for n in d["nodes"]], float)
-        for node, c in zip(d["nodes"], clear(centres)):
-            node["branch_clear_mm"] = float(c) - float(node["radius_mm"])
     return d
-
-
-_CLEARANCE: dict = {}  # (id(anatomy), target) -> (anatomy, clearance function)
-CLEARANCE_SAMPLE_MM2 = 0.25  # wall area per sample point (about 0.5 mm apart)
-
-
-def branch_clearance(anatomy, target: str) -> Callable[[np.ndarray], np.ndarray]:
-    """clear(points (N,3) mm) -> (N,) mm: each point's distance to the nearest wall of a
-    branch not on the way to `target` (the planner's avoid region, its ostium included;
-    inf without one), to within half a sample spacing (CLEARANCE_SAMPLE_MM2). Cached per
-    anatomy and target: a replan's plan gets its clearances in microseconds."""
-    from scipy.spatial import cKDTree
-
-    from navigator.planning.planner import context
-
-    key = (id(anatomy), str(target).upper())
-    hit = _CLEARANCE.get(key)
-    if hit is not None and hit[0] is anatomy:
-        return hit[1]
-    ctx = context(anatomy)
-    _goal, avoid = ctx.masks_for(anatomy, str(target).upper(), None)
-    tri = ctx.S.tri[np.asarray(avoid, bool) & ctx.S.wall]
-    if len(tri) == 0:
-        def clear(points):
-            return np.full(len(np.atleast_2d(points)), np.inf)
-    else:
-        rng = np.random.default_rng(0)
-        n = np.maximum(1, np.ceil(ctx.S.area[np.asarray(avoid, bool) & ctx.S.wall]
-                                  / CLEARANCE_SAMPLE_MM2)).astype(int)
-        w = rng.dirichlet(np.ones(3), size=int(n.sum()))
-        samples = np.einsum("sk,skd->sd", w, np.repeat(tri, n, axis=0))
-        tree = cKDTree(np.vstack([samples, tri.reshape(-1, 3)]))
-
-        def clear(points):
-            return tree.query(np.asarray(points, float).reshape(-1, 3))[0]
-    _CLEARANCE.clear()  # one anatomy at a time is the loop's case
-    _CLEARANCE[key] = (anatomy, clear)
-    return clear
 
 
 def with_approach(d: dict, anatomy, step_mm: float = 3.0) -> dict:

@@ -33,10 +33,9 @@ park_within_mm of the route's end: there the following catheter stays where it i
 wire alone goes on (park; both pushed together buckle in the arch). At most
 max_blind_steps steps in a row run without seeing the tip. A wire the segmenter sees folded
 back on itself (obs.meta["folded"]: its path ends at the fold's apex) is retried at once,
-and held on once the retries are spent. A tip on schedule in a narrow vessel (radius <=
-align_radius_mm, clear of wrong branches' ostia by align_clear_mm) but more than align_mm
-across the route from the step's planned wall contact (the paper's tracking error) is
-aligned: both tools are turned in
+and held on once the retries are spent. A tip on schedule in a narrow
+vessel (radius <= align_radius_mm) but more than align_mm across the route from the step's
+planned wall contact (the paper's tracking error) is aligned: both tools are turned in
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
 it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
@@ -138,9 +137,6 @@ class LoopLimits:
                                    # turned through ALIGN_ROLLS_DEG and kept at the roll that
                                    # brings the tip nearest the contact (once per step)
     max_aligns: int = 12           # alignments per run
-    align_clear_mm: float = 5.0    # ... and only where the node's lumen keeps this far from
-                                   # a wrong branch's wall (a turn in place beside its ostium
-                                   # can turn the tip into it: bovine LCCA 47)
     splice: bool = True            # a new plan keeps the old route behind its start
                                    # (`splice_plan`)
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
@@ -216,8 +212,6 @@ class LoopState:
     exposed_mm: float = 0.0        # ... but never nearer the wire's tip than this
                                    # (LoopLimits.min_exposed_mm)
     catheter_parked_mm: float = float("nan")  # a parked catheter's insertion (nan: it follows)
-    catheter_slack_mm: float = 0.0  # a following catheter this much further back: where a
-                                    # park left it (the wire's corrections since, not its)
     aligns: int = 0                # roll alignments onto the planned wall so far
     align_offset_deg: float = 0.0  # the part of roll_offset_deg the alignments turned
     step_aligns: int = 0           # ... at the current step
@@ -276,14 +270,6 @@ def node_radii_of(plan) -> np.ndarray | None:
     nodes = plan["nodes"] if isinstance(plan, dict) else plan.nodes
     r = [n.get("radius_mm") if isinstance(n, dict) else None for n in nodes]
     return None if any(v is None for v in r) else np.asarray(r, float)
-
-
-def node_clearances(plan) -> np.ndarray:
-    """(N,) mm each node's lumen keeps from a wrong branch's wall ("branch_clear_mm" of an
-    execution plan's node, see `navigator.app.branch_clearance`); inf where not given."""
-    nodes = plan["nodes"] if isinstance(plan, dict) else plan.nodes
-    c = [n.get("branch_clear_mm") if isinstance(n, dict) else None for n in nodes]
-    return np.array([np.inf if v is None else v for v in c], float)
 
 
 def plan_steps(plan) -> list[dict]:
@@ -460,7 +446,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
            path_px: np.ndarray | None = None, radius_mm: float | np.ndarray = 0.0,
            wrong_branch_mm: float = float("nan"),
-           contact_px: np.ndarray | None = None, clear_mm: float = float("inf")) -> Decision:
+           contact_px: np.ndarray | None = None) -> Decision:
     """The loop's decision after executing the step that should bring the tip to node k.
 
     "In the right vessel" is judged in the image against the corridor of the whole planned
@@ -474,8 +460,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     route's 3D corridor (`wrong_branch_excess_mm`), though its image is in the corridor.
     A tip on schedule but more than align_mm (and at most the vessel's diameter + the
     lumen margin) across the route from the step's planned wall contact (`contact_px` (2,)
-    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm, its lumen at least
-    align_clear_mm from a wrong branch's wall (`clear_mm`, node k's), is aligned (turned
+    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm is aligned (turned
     onto that wall), once per step. At the last step a tip more than goal_mm past the
     route's end (`past_end_mm`; the corridor carried on along the last segment) is pulled
     back by a damped part of the overshoot. A wire seen folded (obs.meta["folded"]) is
@@ -587,8 +572,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         off = beside_contact_mm(obs.tip_px, contact_px, path_px, k, mm_per_px)
         r_k = float(np.atleast_1d(radius_mm)[min(k, np.size(radius_mm) - 1)])
         beside = limits.align_mm < off <= 2.0 * r_k + limits.lumen_margin_mm  # on the far wall
-        if (beside and r_k <= limits.align_radius_mm and clear_mm >= limits.align_clear_mm
-                and state.step_aligns == 0 and state.aligns < limits.max_aligns):
+        if (beside and r_k <= limits.align_radius_mm and state.step_aligns == 0
+                and state.aligns < limits.max_aligns):
             return Decision("align", k, f"tip {off:.2f} mm beside the planned wall contact of "
                             f"node {k} (limit {limits.align_mm} mm): turn onto that wall",
                             dev, short)
@@ -615,7 +600,7 @@ def target_axes(step: dict, state: LoopState) -> dict:
     out = {a: float(step["absolute"][a]) + state.base[a] for a in AXES}
     out["guidewire_insertion_mm"] += state.insertion_offset_mm
     if state.catheter_follows:  # but never behind the start configuration
-        cath = out["catheter_insertion_mm"] + state.insertion_offset_mm - state.catheter_slack_mm
+        cath = out["catheter_insertion_mm"] + state.insertion_offset_mm
         # nor, for the retries' lead or that floor, nearer the wire's tip than exposed_mm
         # (a tip inside the catheter cannot be seen): the plan's own gap is the plan's
         most = max(cath, out["guidewire_insertion_mm"] - state.exposed_mm)
@@ -702,11 +687,9 @@ class NavigationLoop:
         # yet, and its roll search starts afresh
         self.state.good_step, self.state.trouble_step, self.state.retries = -1, -1, 0
         self.state.catheter_parked_mm = float("nan")
-        self.state.catheter_slack_mm = 0.0  # a new plan's base puts the catheter where it is
         self.points = node_centres(plan)
         self.contacts = node_points(plan)
         self.contacts_px = np.asarray(self.project(self.contacts), float)
-        self.clear = node_clearances(plan)
         self.steps = plan_steps(plan)
         self.points_px = np.asarray(self.project(self.points), float)
         radii = node_radii_of(plan)
@@ -829,8 +812,7 @@ class NavigationLoop:
                                             self.radii, lim) if obs.found else float("nan"))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
                          self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
-                         self.points_px, self.radii, wrong, self.contacts_px[k],
-                         self.clear[k])
+                         self.points_px, self.radii, wrong, self.contacts_px[k])
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
@@ -983,18 +965,6 @@ class NavigationLoop:
         return beside_contact_mm(np.asarray(tip_px, float), self.contacts_px[k], self.points_px,
                                  k, self.mm_per_px)
 
-    def _unpark(self) -> None:
-        """A parked catheter follows the wire again from where it was parked: the wire's
-        corrections since the park are not its own (else it would jump ahead by all of them,
-        even on a pull-back)."""
-        st = self.state
-        if np.isfinite(st.catheter_parked_mm) and st.catheter_follows:
-            plan = float(self.steps[min(st.step, len(self.steps) - 1)]["absolute"]
-                         ["catheter_insertion_mm"]) + st.base["catheter_insertion_mm"]
-            st.catheter_slack_mm += max(0.0, plan + st.insertion_offset_mm
-                                        - st.catheter_slack_mm - st.catheter_parked_mm)
-        st.catheter_parked_mm = float("nan")
-
     def _back_axes(self, axes: dict) -> dict:
         """The target `retract_mm` behind the last step whose tip was in the route (both
         tools when the catheter follows), at the rolls the tools have now."""
@@ -1005,10 +975,9 @@ class NavigationLoop:
         if st.catheter_follows:
             back["catheter_insertion_mm"] = max(back["catheter_insertion_mm"] - lim.retract_mm,
                                                 st.catheter_floor_mm, floor)
+        back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],
+                                            back["guidewire_insertion_mm"])
         prev = st.last_axes or axes
-        back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],  # a pull-back
-                                            back["guidewire_insertion_mm"],  # pushes nothing
-                                            prev["catheter_insertion_mm"])
         for a in ("guidewire_rotation_deg", "catheter_rotation_deg"):
             back[a] = prev[a]
         return back
@@ -1020,7 +989,7 @@ class NavigationLoop:
         after each: the first roll whose tip stays in the route past the trouble step is kept
         (the retries count restarts there)."""
         st, lim = self.state, self.limits
-        self._unpark()  # both tools are pulled back: it follows again, from where it stands
+        st.catheter_parked_mm = float("nan")  # both tools are pulled back: it follows again
         # pulled back out of where it was aligned: the search turns from the roll before
         st.roll_offset_deg = wrap_roll(st.roll_offset_deg - st.align_offset_deg)
         st.align_offset_deg = 0.0

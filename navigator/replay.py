@@ -15,7 +15,6 @@ from navigator.loop import (
     decide,
     decide_blind,
     node_centres,
-    node_clearances,
     node_points,
     node_radii_of,
     wrong_branch_excess_mm,
@@ -67,8 +66,7 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
     # per plan: lumen centres (N,3), radii (N,) or None, centres and contacts in the image
     routes = {pid: (node_centres(p), node_radii_of(p),
                     registration.project(carm, node_centres(p)),
-                    registration.project(carm, node_points(p)), node_clearances(p))
-              for pid, p in plans.items()}
+                    registration.project(carm, node_points(p))) for pid, p in plans.items()}
     frame_plan = {ev["index"]: int(ev.get("plan_id", 0)) for ev in rec.events("frame")}
     recorded = [ev for ev in rec.events() if ev.get("type") == "decision"
                 or ev.get("kind") == "decision"]
@@ -102,8 +100,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 kind = type(getattr(state, key))
                 setattr(state, key, kind(val) if val is not None else kind("nan"))
             k = int(want["step"])
-            pts, radii, pts_px, contacts_px, clear = routes.get(
-                frame_plan.get(obs.frame_index, 0), routes[0])
+            pts, radii, pts_px, contacts_px = routes.get(frame_plan.get(obs.frame_index, 0),
+                                                         routes[0])
             k = min(k, len(pts) - 1)
             exp_px = np.asarray(ev.get("expected_px") or pts_px[k])
             goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px))
@@ -119,8 +117,7 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 wrong = (wrong_branch_excess_mm(obs.tip_mm, in_wrong_branch, pts, r_k, limits)
                          if obs.found else float("nan"))
                 got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
-                             goal, k == len(pts) - 1, pts_px, r_k, wrong, contacts_px[k],
-                             clear[k])
+                             goal, k == len(pts) - 1, pts_px, r_k, wrong, contacts_px[k])
             if got.kind == want["kind"]:
                 agree += 1
             else:

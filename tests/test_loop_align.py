@@ -26,12 +26,12 @@ def obs_at(x, z):
     return L.Observation(0.0, True, project(tip)[0], tip, 0, 0.0)
 
 
-def decide_at(x, z=4.0, radius_mm=WALL_MM, state=None, clear_mm=float("inf"), **limits):
+def decide_at(x, z=4.0, radius_mm=WALL_MM, state=None, **limits):
     plan = wall_plan(radius_mm=radius_mm)
     pts, contacts = L.node_centres(plan), L.node_points(plan)
     return L.decide(obs_at(x, z), project(pts[1])[0], pts[1], pts, 1, MM_PER_PX,
                     L.LoopLimits(**limits), state or L.LoopState(), 0.0, False, False,
-                    project(pts), radius_mm, float("nan"), project(contacts[1])[0], clear_mm)
+                    project(pts), radius_mm, float("nan"), project(contacts[1])[0])
 
 
 def test_a_tip_on_the_far_wall_of_a_narrow_vessel_is_aligned_once_per_step():
@@ -42,17 +42,6 @@ def test_a_tip_on_the_far_wall_of_a_narrow_vessel_is_aligned_once_per_step():
     assert decide_at(-2.0, state=L.LoopState(step_aligns=1)).kind == "continue"
     assert decide_at(-2.0, state=L.LoopState(aligns=12)).kind == "continue"  # max_aligns
     assert decide_at(-2.0, align_mm=float("inf")).kind == "continue"        # switched off
-
-
-def test_a_tip_beside_a_wrong_branchs_ostium_is_not_turned_in_place():
-    # node 1's lumen 3 mm from a wrong branch's wall: a turn there can turn the tip into it
-    assert decide_at(-2.0, clear_mm=3.0).kind == "continue"
-    assert decide_at(-2.0, clear_mm=5.0).kind == "align"
-    assert decide_at(-2.0, clear_mm=3.0, align_clear_mm=2.0).kind == "align"
-    plan = wall_plan()
-    assert np.all(np.isinf(L.node_clearances(plan)))
-    plan["nodes"][1]["branch_clear_mm"] = 3.0
-    assert L.node_clearances(plan)[1] == 3.0
 
 
 def test_the_lag_along_the_route_does_not_count_as_beside_the_contact():

@@ -105,30 +105,6 @@ def test_execution_plan_carries_lumen_centres_and_reaches_on_to_the_target(class
     assert given == p.to_dict()
 
 
-def test_branch_clearance_is_the_distance_to_the_nearest_wrong_branch_wall(classic):
-    from trimesh.triangles import closest_point
-
-    from navigator.planning.planner import context
-
-    clear = A.branch_clearance(classic, "LCCA")
-    ctx = context(classic)
-    _goal, avoid = ctx.masks_for(classic, "LCCA", None)
-    tri = ctx.S.tri[avoid & ctx.S.wall]
-    rng = np.random.default_rng(1)
-    lo, hi = classic.vertices.min(0), classic.vertices.max(0)
-    P = lo + rng.random((40, 3)) * (hi - lo)
-    exact = np.array([np.linalg.norm(closest_point(tri, np.repeat(p[None], len(tri), 0)) - p,
-                                     axis=1).min() for p in P])
-    got = clear(P)
-    assert np.all(got >= exact - 1e-9) and np.all(got - exact < 0.5)  # samples on those walls
-    assert clear(classic.landmarks["LCCA"][-1:])[0] > 20.0   # deep in the target vessel
-    d = A.execution_plan(A.make_plan(classic, "LCCA", 0), "steered", [0, -1.0, 0], classic)
-    c = np.array([n["branch_clear_mm"] for n in d["nodes"]])
-    r = np.array([n["radius_mm"] for n in d["nodes"]])
-    assert np.allclose(c, clear(np.array([n["centre"] for n in d["nodes"]])) - r)
-    assert c[-1] > 5.0 and c.min() < 5.0  # the route passes wrong branches' ostia on its way
-
-
 def test_goal_checker_accepts_the_goal_ball_and_rejects_the_arch(classic):
     carm = load_carm().centred_on(classic.vertices)
     reg = Registration(np.eye(3), np.zeros(3))

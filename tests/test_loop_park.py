@@ -97,24 +97,3 @@ def test_a_retry_or_a_new_plan_lets_the_catheter_follow_again():
     loop.state.catheter_parked_mm = 12.0
     loop._set_plan(following_plan())
     assert np.isnan(loop.state.catheter_parked_mm)
-
-
-def test_a_retry_after_a_park_never_pushes_the_catheter_and_it_follows_on_from_where_it_stood():
-    """Parked at 40 mm, the wire alone corrected 30 mm on: the retry's pull-back leaves the
-    catheter at most where it stands (its following target, with the wire's corrections,
-    lay 4 mm ahead) and the re-advance carries it on from there, not 16 mm ahead of it."""
-    clock, robot = Clock(), FakeRobot()
-    loop = L.NavigationLoop(robot, TipFollowsInsertion(robot, clock), following_plan(), project,
-                            MM_PER_PX, at_goal=lambda m, p: False, limits=L.LoopLimits(),
-                            clock=clock)
-    st = loop.state
-    st.step, st.good_step, st.insertion_offset_mm, st.catheter_parked_mm = 8, 7, 30.0, 40.0
-    axes = L.target_axes(loop.steps[8], st)
-    assert axes["catheter_insertion_mm"] == 40.0 and axes["guidewire_insertion_mm"] == 66.0
-    st.last_axes = dict(axes)
-    loop._retry(axes)
-    assert max(t.catheter_insertion_mm for _id, t in robot.moves) <= 40.0
-    assert L.target_axes(loop.steps[8], st)["catheter_insertion_mm"] == pytest.approx(40.0)
-    assert L.target_axes(loop.steps[9], st)["catheter_insertion_mm"] == pytest.approx(44.0)
-    loop._set_plan(following_plan())  # a new plan's base puts the catheter where it is
-    assert st.catheter_slack_mm == 0.0

@@ -18,17 +18,14 @@ from navigator.twin.rig import TwinSettings
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
     """A short closed-loop run on the classic phantom (30 commands), recorded. Alignments
-    onto the planned wall are allowed in the aorta too (align_radius_mm) and beside the
-    branches' ostia (align_clear_mm), where the wire rides the arch's outer wall and the
-    planned contacts its inner one (about 4.5 mm off), so the run aligns on any machine
-    (which other decisions 30 commands reach differs between machines: the phantom's mesh
-    does, at its last float bits)."""
+    onto the planned wall are allowed in the aorta too (align_radius_mm), where the wire
+    rides the arch's outer wall and the planned contacts its inner one (about 4.5 mm off),
+    so the run aligns on any machine (which other decisions 30 commands reach differs
+    between machines: the phantom's mesh does, at its last float bits)."""
     rec = tmp_path_factory.mktemp("runs") / "classic-rcca"
     cfg = RunConfig(anatomy="classic", target="rcca", record=rec, seed=0,
                     twin=TwinSettings(losses="realistic", speedup=200.0),
-                    # (not -inf: a recording stores an infinite limit as None, read as +inf)
-                    limits=replace(LoopLimits(), max_steps=30, align_radius_mm=30.0,
-                                   align_clear_mm=-1000.0))
+                    limits=replace(LoopLimits(), max_steps=30, align_radius_mm=30.0))
     return run_navigation(cfg), rec
 
 
