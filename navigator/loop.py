@@ -33,7 +33,7 @@ park_within_mm of the route's end: there the following catheter stays where it i
 wire alone goes on (park; both pushed together buckle in the arch). At most
 max_blind_steps steps in a row run without seeing the tip. A wire the segmenter sees folded
 back on itself (obs.meta["folded"]: its path ends at the fold's apex) is retried at once,
-and held on once the retries are spent. A tip on schedule in a narrow
+and held once the retries are spent. A tip on schedule in a narrow
 vessel (radius <= align_radius_mm) but more than align_mm across the route from the step's
 planned wall contact (the paper's tracking error) is aligned: both tools are turned in
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought

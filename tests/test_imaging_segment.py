@@ -277,3 +277,22 @@ def test_a_wire_folded_back_on_itself_is_not_taken_for_a_wire_ending_at_the_fold
     det = segment_wire(img, carm.mm_per_px_at_isocentre)
     assert det.found, det.reason
     assert _err_mm(det, truth, carm) < 0.5
+
+
+def test_only_a_small_loop_whose_rim_the_tip_lies_on_reads_as_a_fold():
+    import cv2
+
+    from navigator.imaging.segment import _loop_at
+
+    def ring(r):
+        sk = np.zeros((200, 200), np.uint8)
+        cv2.circle(sk, (100, 100), r, 1, 1)
+        sk[100 + r:, 100] = 1  # the tool's shaft leaving the loop
+        return sk.astype(bool)
+
+    small, large = ring(8), ring(60)
+    assert 150 < _loop_at(small, np.array([100.0, 92.0]), 3.0, 1000.0) < 250  # on its rim
+    assert _loop_at(small, np.array([100.0, 100.0]), 3.0, 1000.0) == 0  # inside, off the rim
+    assert _loop_at(small, np.array([100.0, 60.0]), 3.0, 1000.0) == 0   # away from it
+    assert _loop_at(large, np.array([100.0, 42.0]), 3.0, 1000.0) == 0   # too large a loop
+    assert _loop_at(large, np.array([100.0, 45.0]), 3.0, 1e5) == 0      # a tip inside it
