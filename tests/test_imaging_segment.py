@@ -230,7 +230,6 @@ def test_fused_kernels_match_the_reference_filters():
     assert np.allclose(ridge_response(g), want, atol=1e-6)
 
 
-
 def _folded_wire(catheter, carm, straight_mm, r_mm, fold):
     """(N, 3) guidewire: `straight_mm` straight beyond the catheter's tip, then (fold) a half
     circle of radius r_mm across the beam and straight back to touch the wire 2 mm beyond

@@ -364,7 +364,6 @@ def test_a_tool_seen_without_its_wire_stands_for_the_tip_at_its_end_nearest_the_
         assert np.linalg.norm(second.tip_px - [600, 500]) < 8.0
 
 
-
 def _folded_frame(fold: bool) -> np.ndarray:
     """A catheter-wide line ending at (500, 600) and a thin wire beyond it: folded, 7 mm up,
     a half circle and back down to touch the catheter's end; else 35 mm straight up."""
@@ -399,6 +398,7 @@ def test_perception_reports_a_folded_wire_as_folded_not_as_a_tip_at_the_fold():
     folded = p.observe(0.15)  # after a motion: the tracker's gate would pass the fold's apex
     assert not folded.found and folded.meta["folded"]
     assert "folded" in folded.meta["reason"]
+
 
 def test_when_none_of_the_first_seeds_stays_in_the_lumen_more_are_tried(monkeypatch):
     """None of the first 4 seeds stays in the lumen (as bovine RCCA seed 32's did on the

@@ -902,7 +902,6 @@ def test_a_tip_lost_at_the_image_border_is_retracted_not_turned_in_place():
     assert any("image border" in d["reason"] for d in out.decisions if d["kind"] == "retry")
 
 
-
 class FoldsUnlessTurned(TipFollowsInsertion):
     """Past z = 10 mm the wire folds back on itself (perception reports no tip, "folded")
     unless it is rolled by `free` deg."""
@@ -936,6 +935,7 @@ def test_a_wire_that_stays_folded_holds_once_the_retries_are_spent():
     assert out.stop == L.DEVIATION and robot.held
     assert "folded" in out.reason and "after 3 retries" in out.reason
     assert [d["kind"] for d in out.decisions].count("retry") == 3
+
 
 def test_a_tip_in_a_wrong_branch_is_off_the_route_though_its_image_is_in_the_corridor():
     """Branches sharing an ostium overlap in one view: the back-projected tip's 3D excess
