@@ -648,8 +648,7 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
         det = _best_branch(det, grey, skel, path_rc, (x0, y0), (sx, sy), mm_per_px, work_mmpp,
                            prior_tip_px, p, mean_z, timings)
     if det.found:
-        tip_box = (det.tip_px + 0.5) * (sx, sy) - 0.5 - (x0, y0)
-        area = _loop_at(skel, tip_box, p.fold_near_mm / work_mmpp,
+        area = _loop_at(skel, _to_box(det.tip_px, (sx, sy), (x0, y0)), p.fold_near_mm / work_mmpp,
                         p.fold_max_area_mm2 / work_mmpp ** 2)
         if area * work_mmpp ** 2 >= p.fold_min_area_mm2:
             det = _not_found(f"{FOLDED} (a loop of {area * work_mmpp ** 2:.0f} mm^2 at the "
@@ -657,6 +656,12 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
     timings["refine"] = (time.perf_counter() - t3) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return det
+
+
+def _to_box(px: np.ndarray, scale, off) -> np.ndarray:
+    """Full-resolution pixels (..., 2) (x, y) -> the working image's, less the box offset
+    `off` (x0, y0); `scale` (sx, sy) working px per full px."""
+    return (np.asarray(px, float) + 0.5) * np.asarray(scale, float) - 0.5 - np.asarray(off, float)
 
 
 def _loop_at(skel: np.ndarray, xy: np.ndarray, near: float, max_area: float) -> int:
@@ -674,9 +679,9 @@ def _loop_at(skel: np.ndarray, xy: np.ndarray, near: float, max_area: float) -> 
                                                          ltype=cv2.CV_32S)
     x, y = x - x0 + 1, y - y0 + 1
     r = int(np.ceil(near)) + 1
-    win = lab[max(0, y - r): y + r + 1, max(0, x - r): x + r + 1]
-    yy, xx = np.mgrid[max(0, y - r): max(0, y - r) + win.shape[0],
-                      max(0, x - r): max(0, x - r) + win.shape[1]]
+    wy, wx = max(0, y - r), max(0, x - r)
+    win = lab[wy: y + r + 1, wx: x + r + 1]
+    yy, xx = np.ogrid[wy: wy + win.shape[0], wx: wx + win.shape[1]]
     seen = np.unique(win[((xx - x) ** 2 + (yy - y) ** 2 <= near ** 2) & (win > 0)])
     outside = lab[0, 0]
     if outside not in seen:
@@ -708,8 +713,9 @@ def _best_branch(det, grey, skel, path_rc, off, scale, mm_per_px, work_mmpp, pri
             continue
         # the wire lies mostly clear of the longest path, farther than a catheter's width
         # (where the tool lies over itself, a catheter stretch can read as wire)
-        cx = np.clip(((d.centerline_px[:, 0] + 0.5) * scale[0] - 0.5 - off[0]).astype(int), 0, skel.shape[1] - 1)
-        cy = np.clip(((d.centerline_px[:, 1] + 0.5) * scale[1] - 0.5 - off[1]).astype(int), 0, skel.shape[0] - 1)
+        box = _to_box(d.centerline_px, scale, off).astype(int)
+        cx = np.clip(box[:, 0], 0, skel.shape[1] - 1)
+        cy = np.clip(box[:, 1], 0, skel.shape[0] - 1)
         if float(np.mean(dmain[cy, cx] > p.catheter_max_mm / work_mmpp)) < 0.5:
             continue
         dist = float(np.linalg.norm(d.tip_px - prior)) if has_prior else 0.0
