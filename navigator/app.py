@@ -58,6 +58,14 @@ class RunConfig:
     view_deg: tuple[float, float] | None = None
     twin_view_deg: tuple[float, float] = (45.0, 0.0)
 
+    def check(self) -> None:
+        """Refuse, before any planning or motion, a run that cannot start (InputError)."""
+        if self.source == "sim" and self.robot != "sim":
+            raise InputError("--source sim is the digital twin: it needs --robot sim")
+        if self.source != "sim" and self.landmarks is None:
+            raise InputError("a live run needs --landmarks FILE with the landmark pixels "
+                             "of the first frame (JSON {label: [u, v]})")
+
 
 @dataclass
 class RunResult:
@@ -619,6 +627,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
     from navigator.recording import RecordingWriter, anatomy_reference
     from navigator.viz import RunLogger
 
+    cfg.check()
     say = progress or (lambda msg: None)
     anatomy = load(cfg.anatomy, faces=cfg.faces)
     carm = load_carm()
@@ -636,8 +645,6 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
     if sim:
         from navigator.twin.rig import DigitalTwin
 
-        if cfg.robot != "sim":
-            raise InputError("--source sim is the digital twin: it needs --robot sim")
         start = np.asarray(plan0.start_point)
         pre = float(np.linalg.norm(np.asarray(plan0.nodes[0].point) - start))
         twin = DigitalTwin(anatomy, carm, start, np.asarray(plan0.start_direction), pre,
@@ -663,9 +670,6 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         else:
             from navigator.registration import read_landmark_pixels, register_from_pixels
 
-            if cfg.landmarks is None:
-                raise InputError("a live run needs --landmarks FILE with the landmark pixels "
-                                 "of the first frame (JSON {label: [u, v]})")
             pixels = read_landmark_pixels(cfg.landmarks)
             registration = register_from_pixels(carm, anatomy, pixels)
         config = _config_dict(cfg)

@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from navigator.errors import InputError
+from navigator.warmup import precompile
 
 
 def _echo_summary(title: str, s: dict) -> None:
@@ -54,6 +55,8 @@ def run_cmd(
                     twin=TwinSettings(losses=twin), closed_loop=not open_loop, rotation=rotation)
     if max_steps is not None:
         cfg = replace(cfg, limits=replace(cfg.limits, max_steps=max_steps))
+    cfg.check()
+    precompile(say=None if as_json else typer.echo)
     res = run_navigation(cfg, progress=None if as_json else typer.echo)
     s = res.summary()
     if as_json:
@@ -81,6 +84,7 @@ def demo_cmd(
     rec = out / f"{anatomy}-{target.lower()}-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
+    precompile(say=typer.echo)
     res = run_navigation(RunConfig(anatomy=anatomy, target=target, record=rec, seed=seed),
                          progress=typer.echo)
     analysis = run_analysis([rec], out=rec / "analysis")
@@ -147,6 +151,7 @@ def bench_loop_cmd(
     if bad or not chosen:
         raise typer.BadParameter(f"unknown mode(s) {bad}; choose from {', '.join(MODES)}",
                                  param_hint="--modes")
+    precompile(say=None if as_json else typer.echo)
     res = run_bench(seeds, [a for a in anatomies.split(",") if a],
                     [t for t in targets.split(",") if t], jobs, out, modes=chosen,
                     max_steps=max_steps, first_seed=first_seed)
@@ -156,9 +161,29 @@ def bench_loop_cmd(
         print_table(res)
 
 
+def bench_warmup_cmd(
+    jobs: Optional[int] = typer.Option(None, "--jobs", min=1, help="Cores (default: all)."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """A new install's first-run compile on an empty numba cache: the kernels compiled one
+    after another (a run without precompile) vs precompiled one group per core."""
+    from navigator.warmup import bench_warmup
+
+    r = bench_warmup(jobs=jobs)
+    if as_json:
+        typer.echo(json.dumps(r))
+        return
+    typer.echo(f"groups {', '.join(r['groups'])} on {r['jobs']} core(s), empty numba cache")
+    typer.echo(f"  one after another (no precompile): {r['serial_cold_s']:6.1f} s")
+    typer.echo(f"  precompile:                        {r['precompile_s']:6.1f} s")
+    typer.echo(f"  then the same work from the cache: {r['run_after_precompile_s']:6.1f} s")
+    typer.echo(f"  first run saved:                   {r['first_run_saved_s']:6.1f} s")
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add run, demo, replay and bench loop."""
+    """Add run, demo, replay, bench loop and bench warmup."""
     app.command("run")(run_cmd)
     app.command("demo")(demo_cmd)
     app.command("replay")(replay_cmd)
     bench.command("loop")(bench_loop_cmd)
+    bench.command("warmup")(bench_warmup_cmd)

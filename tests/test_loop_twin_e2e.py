@@ -165,25 +165,28 @@ def test_a_spliced_plan_is_recorded_and_replayed_as_the_loop_used_it(tmp_path, m
     """Bovine LCCA seed 0 without retries replans within a few commands; a new plan keeps
     the old route behind it (`splice_plan`): the recording holds the plan the loop used, so
     replay agrees on every decision, every frame names a plan the recording has (a failed
-    replan, here every one after the first, leaves the plan in force) and the analysis
-    judges its nodes against it."""
+    replan, here every one after the first that succeeds, leaves the plan in force) and the
+    analysis judges its nodes against it. Replans are bounded by iterations, not wall time,
+    so the run does not depend on this machine's speed."""
     import navigator.app as app
     from navigator.analysis.tracking_error import analyze_recording
 
-    make_plan, replans = app.make_plan, []
+    make_plan, found = app.make_plan, []
 
-    def first_replan_only(anatomy, target, seed, start_point=None, *args, **kwargs):
-        if start_point is not None:
-            replans.append(start_point)
-            if len(replans) > 1:
-                raise app.InputError("no second replan in this test")
-        return make_plan(anatomy, target, seed, start_point, *args, **kwargs)
+    def one_new_plan_only(anatomy, target, seed, start_point=None, *args, **kwargs):
+        if start_point is None:
+            return make_plan(anatomy, target, seed, start_point, *args, **kwargs)
+        if any(p.success for p in found):
+            raise app.InputError("no second new plan in this test")
+        found.append(make_plan(anatomy, target, seed, start_point, *args, **kwargs))
+        return found[-1]
 
-    monkeypatch.setattr(app, "make_plan", first_replan_only)
+    monkeypatch.setattr(app, "make_plan", one_new_plan_only)
     rec = tmp_path / "bovine-lcca"
     cfg = RunConfig(anatomy="bovine", target="lcca", record=rec, seed=0,
                     twin=TwinSettings(losses="realistic", speedup=200.0),
-                    limits=replace(LoopLimits(), max_steps=30, max_retries=0))
+                    limits=replace(LoopLimits(), max_steps=30, max_retries=0),
+                    replan_budget_s=None)
     res = run_navigation(cfg)
     r = Recording.open(rec)
     plans = {0: r.session["plan"], **{e["plan_id"]: e["plan"] for e in r.events("plan")}}
