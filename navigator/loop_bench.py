@@ -243,3 +243,77 @@ def print_table(res: dict) -> None:
         c.print(f"machine: a busy loop of {m['probe_s']:g} s before the runs was stopped "
                 f"{m['stops_over_10_ms']} times for over 10 ms, the longest "
                 f"{m['longest_stop_ms']} ms")
+    modes = list(res["modes"])
+    for other in modes[1:]:
+        print_comparison(paired_comparison([r for r in res["rows"] if r["mode"] == modes[0]],
+                                           [r for r in res["rows"] if r["mode"] == other]),
+                         modes[0], other)
+
+
+def _run_name(key: tuple) -> str:
+    return " ".join(str(k) for k in key)
+
+
+def paired_comparison(rows_a: list[dict], rows_b: list[dict], by_mode: bool = False) -> dict:
+    """Run-for-run comparison of two sets of `bench loop` rows (A: before, B: the change),
+    paired by (anatomy, target, seed[, mode]). Success: runs gained and lost, and McNemar's
+    exact p (two-sided binomial test on the discordant pairs). Tracking error: the runs'
+    mean paper's error (mm) over pairs where both reached the target, with the Wilcoxon
+    signed-rank p of the paired differences."""
+    from scipy.stats import binomtest, wilcoxon
+
+    def keyed(rows):
+        cols = ("anatomy", "target", "seed") + (("mode",) if by_mode else ())
+        return {tuple(r[c] for c in cols): r for r in rows}
+
+    a, b = keyed(rows_a), keyed(rows_b)
+    keys = sorted(set(a) & set(b), key=str)
+    if not keys:
+        from navigator.errors import InputError
+
+        raise InputError("no run is in both benchmark results: compare results of the same "
+                         "anatomies, targets and seeds (bench loop --json)")
+    won = lambda r: bool(r.get("true_success"))  # noqa: E731
+    gained = [_run_name(k) for k in keys if won(b[k]) and not won(a[k])]
+    lost = [_run_name(k) for k in keys if won(a[k]) and not won(b[k])]
+    changed = sum(any(a[k].get(c) != b[k].get(c) for c in ("stop", "commands", "true_success"))
+                  for k in keys)
+    discordant = len(gained) + len(lost)
+    p_success = binomtest(len(gained), discordant).pvalue if discordant else 1.0
+    both = [(a[k]["tracking_error_mm_mean"], b[k]["tracking_error_mm_mean"]) for k in keys
+            if won(a[k]) and won(b[k]) and a[k].get("tracking_error_mm_mean") is not None
+            and b[k].get("tracking_error_mm_mean") is not None]
+    ta, tb = (np.asarray(v, float) for v in zip(*both)) if both else (np.zeros(0),) * 2
+    diff = tb - ta
+    p_error = float(wilcoxon(diff).pvalue) if np.any(diff != 0) else 1.0
+    total = lambda rows, c: int(sum(rows[k].get(c) or 0 for k in keys))  # noqa: E731
+    return {"pairs": len(keys), "only_in_a": len(set(a) - set(b)), "only_in_b": len(set(b) - set(a)),
+            "success_a": sum(won(a[k]) for k in keys), "success_b": sum(won(b[k]) for k in keys),
+            "gained": gained, "lost": lost, "runs_changed": int(changed),
+            "p_success": float(p_success),
+            "tracking_pairs": len(both),
+            "tracking_error_mm_mean_a": round(float(ta.mean()), 3) if both else None,
+            "tracking_error_mm_mean_b": round(float(tb.mean()), 3) if both else None,
+            "tracking_error_mm_change": round(float(diff.mean()), 3) if both else None,
+            "p_tracking_error": p_error,
+            "commands_a": total(a, "commands"), "commands_b": total(b, "commands")}
+
+
+def print_comparison(cmp: dict, name_a: str = "A", name_b: str = "B") -> None:
+    """The paired comparison as a few lines."""
+    from rich.console import Console
+
+    c = Console()
+    c.print(f"{name_a} vs {name_b}: {cmp['pairs']} paired runs, {cmp['runs_changed']} changed")
+    c.print(f"  reached the target: {cmp['success_a']} -> {cmp['success_b']} "
+            f"({len(cmp['gained'])} gained, {len(cmp['lost'])} lost; McNemar exact "
+            f"p = {cmp['p_success']:.3g})")
+    for what in ("gained", "lost"):
+        if runs := cmp[what]:
+            more = f" and {len(runs) - 8} more" if len(runs) > 8 else ""
+            c.print(f"    {what}: {', '.join(runs[:8])}{more}")
+    if cmp["tracking_pairs"]:
+        c.print(f"  paper's tracking error, mean of the {cmp['tracking_pairs']} runs both reach: "
+                f"{cmp['tracking_error_mm_mean_a']} -> {cmp['tracking_error_mm_mean_b']} mm "
+                f"(Wilcoxon p = {cmp['p_tracking_error']:.3g})")
+    c.print(f"  commands in all: {cmp['commands_a']} -> {cmp['commands_b']}")

@@ -161,6 +161,37 @@ def bench_loop_cmd(
         print_table(res)
 
 
+def _bench_rows(path: Path) -> list[dict]:
+    """The runs of a `bench loop --json` result file."""
+    try:
+        rows = json.loads(path.read_text())["rows"]
+        if not all({"anatomy", "target", "seed", "mode"} <= set(r) for r in rows):
+            raise KeyError("a run without its anatomy, target, seed or mode")
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file (write one with: navigator bench loop --json "
+                         f"> {path.name})") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise InputError(f"{path}: not a `navigator bench loop --json` result "
+                         f"({type(e).__name__}: {e})") from None
+    return rows
+
+
+def bench_compare_cmd(
+    before: Path = typer.Argument(..., help="`bench loop --json` output of the code before."),
+    after: Path = typer.Argument(..., help="... and of the change, on the same seeds."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Two `bench loop` results run for run: runs gained and lost with McNemar's exact p,
+    the paired change in the paper's tracking error (Wilcoxon p), commands."""
+    from navigator.loop_bench import paired_comparison, print_comparison
+
+    cmp = paired_comparison(_bench_rows(before), _bench_rows(after), by_mode=True)
+    if as_json:
+        typer.echo(json.dumps(cmp))
+    else:
+        print_comparison(cmp, before.name, after.name)
+
+
 def bench_warmup_cmd(
     jobs: Optional[int] = typer.Option(None, "--jobs", min=1, help="Cores (default: all)."),
     as_json: bool = typer.Option(False, "--json"),
@@ -181,9 +212,10 @@ def bench_warmup_cmd(
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add run, demo, replay, bench loop and bench warmup."""
+    """Add run, demo, replay, bench loop, bench compare and bench warmup."""
     app.command("run")(run_cmd)
     app.command("demo")(demo_cmd)
     app.command("replay")(replay_cmd)
     bench.command("loop")(bench_loop_cmd)
+    bench.command("compare")(bench_compare_cmd)
     bench.command("warmup")(bench_warmup_cmd)
