@@ -287,7 +287,8 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], by_mode: bool = Fa
     diff = tb - ta
     p_error = float(wilcoxon(diff).pvalue) if np.any(diff != 0) else 1.0
     total = lambda rows, c: int(sum(rows[k].get(c) or 0 for k in keys))  # noqa: E731
-    return {"pairs": len(keys), "only_in_a": len(set(a) - set(b)), "only_in_b": len(set(b) - set(a)),
+    return {"pairs": len(keys), "only_in_a": len(set(a) - set(b)),
+            "only_in_b": len(set(b) - set(a)),
             "success_a": sum(won(a[k]) for k in keys), "success_b": sum(won(b[k]) for k in keys),
             "gained": gained, "lost": lost, "runs_changed": int(changed),
             "p_success": float(p_success),

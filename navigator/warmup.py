@@ -1,8 +1,8 @@
 """Compile the loop's numba kernels before a run, one group per core, once per install.
 
 numba caches compiled kernels beside their sources (`cache=True`), but the first run on a
-new install compiles them all in one process, one after another (about 100 s on 2 cores
-here). `precompile` compiles the independent groups in parallel processes instead; the run
+new install compiles them all in one process, one after another (52-104 s on the 2-core
+machines measured). `precompile` compiles the independent groups in parallel processes instead; the run
 then loads them from the cache. When the cache is already warm it costs one file check.
 """
 
