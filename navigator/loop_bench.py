@@ -193,6 +193,7 @@ def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
         if tmp is not None:
             tmp.cleanup()
     return {"rows": rows, "modes": {m: _agg([r for r in rows if r["mode"] == m]) for m in modes},
+            "comparisons": mode_comparisons(rows, modes),
             "aim": {"success_rate": 1.0, "tracking_error_mm_max": 0.64,
                     "latency_ms_max": LATENCY_BUDGET_MS,
                     "replan_ms_max": 50.0},
@@ -243,11 +244,16 @@ def print_table(res: dict) -> None:
         c.print(f"machine: a busy loop of {m['probe_s']:g} s before the runs was stopped "
                 f"{m['stops_over_10_ms']} times for over 10 ms, the longest "
                 f"{m['longest_stop_ms']} ms")
-    modes = list(res["modes"])
-    for other in modes[1:]:
-        print_comparison(paired_comparison([r for r in res["rows"] if r["mode"] == modes[0]],
-                                           [r for r in res["rows"] if r["mode"] == other]),
-                         modes[0], other)
+    for name, cmp in (res.get("comparisons") or mode_comparisons(res["rows"],
+                                                                 list(res["modes"]))).items():
+        print_comparison(cmp, *name.split(" vs "))
+
+
+def mode_comparisons(rows: list[dict], modes) -> dict:
+    """"FIRST vs MODE" -> `paired_comparison` of each later mode's runs with the first's."""
+    modes = list(modes)
+    of = lambda m: [r for r in rows if r["mode"] == m]  # noqa: E731
+    return {f"{modes[0]} vs {m}": paired_comparison(of(modes[0]), of(m)) for m in modes[1:]}
 
 
 def _run_name(key: tuple) -> str:

@@ -183,6 +183,8 @@ def test_bench_loop_command_runs_the_seeds_asked_for_in_both_modes():
     assert [(r["seed"], r["mode"]) for r in out["rows"]] == [(7, "closed"), (7, "open-paper")]
     assert all(r["commands"] <= 2 and r["stop"] for r in out["rows"])
     assert out["modes"]["closed"]["runs"] == 1 and out["machine"]["probe_s"] > 0
+    cmp = out["comparisons"]["closed vs open-paper"]
+    assert cmp["pairs"] == 1 and cmp["success_a"] == cmp["success_b"] == 0
 
 
 def test_bench_loop_modes_compare_the_closed_loop_with_and_without_aligning(tmp_path):
