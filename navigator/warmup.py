@@ -83,10 +83,9 @@ def is_cold() -> bool:
     return False
 
 
-def _run(fn: Callable[[], None]) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
+def _jobs(jobs: int | None, groups) -> int:
+    """Processes for `groups`: `jobs` (default: the cores), at most one per group."""
+    return max(1, min(jobs or os.cpu_count() or 1, len(groups)))
 
 
 def precompile(say: Callable[[str], None] | None = None, jobs: int | None = None,
@@ -95,13 +94,13 @@ def precompile(say: Callable[[str], None] | None = None, jobs: int | None = None
     is cold (or `force`); returns the wall time (s), 0 when nothing was needed."""
     if not force and not is_cold():
         return 0.0
-    jobs = max(1, min(jobs or os.cpu_count() or 1, len(groups)))
+    jobs = _jobs(jobs, groups)
     if say is not None:
         say(f"compiling the kernels on {jobs} core(s) (first run after an install only)")
     t0 = time.perf_counter()
     failed = []
     with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
-        for g, f in [(g, pool.submit(_run, g)) for g in groups]:
+        for g, f in [(g, pool.submit(g)) for g in groups]:
             try:
                 f.result()
             except Exception as e:  # a speed-up only: the run compiles what is missing
@@ -137,7 +136,7 @@ def bench_warmup(groups=None, jobs: int | None = None) -> dict:
     same groups again on the cache `precompile` left (what the run then pays)."""
     groups = GROUPS if groups is None else groups
     refs = [(g.__module__, g.__qualname__) for g in groups]
-    jobs = max(1, min(jobs or os.cpu_count() or 1, len(groups)))
+    jobs = _jobs(jobs, groups)
     with tempfile.TemporaryDirectory(prefix="navigator-numba-") as tmp:
         serial = _timed_child(_SERIAL, refs, jobs, os.path.join(tmp, "serial"))
         parallel = _timed_child(_PARALLEL, refs, jobs, os.path.join(tmp, "parallel"))
