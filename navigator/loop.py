@@ -10,9 +10,11 @@ compare its decisions with the recorded ones (the clock readings it used are rec
 
 What the tip is compared with (all in the image, mm at the isocentre):
 - the route's corridor: the lumen centres beside the planned contacts (`node_centres`) with
-  a half width of the vessel radius + lumen_margin_mm. The contacts hug one wall (the arch's
-  inner side) while the tools ride the other; a tip in the corridor is in the right vessel.
-- its place along the projected path near node k: behind by more than correct_mm is
+  a half width of the vessel radius + lumen_margin_mm. The contacts lie on one wall while
+  the tools may ride another; a tip in the corridor is in the right vessel.
+- its place along the projected planned contacts near node k (the path the steps'
+  insertions are computed on: the centres beside them jump back and forth where the local
+  radius does, at an ostium or on a coarse wall): behind by more than correct_mm is
   corrected by inserting more (once per step, up to final_corrections at the last step,
   where a tip past the route's end is pulled back);
   ahead by more than skip_mm, the remaining steps resume from the node it has reached
@@ -257,9 +259,9 @@ def node_points(plan) -> np.ndarray:
 
 def node_centres(plan) -> np.ndarray:
     """(N, 3) mm: the lumen centre beside each plan node ("centre" of an execution plan's
-    node, see `navigator.app.lumen_centres`), else the contact point itself. The loop
-    compares the tip with these: the planned contacts hug one wall (the arch's inner side)
-    while the tools may ride the opposite one, in the right vessel all the same."""
+    node, see `navigator.app.lumen_centres`), else the contact point itself. The loop's
+    corridor is built on these: the planned contacts lie on one wall while the tools may
+    ride another, in the right vessel all the same."""
     nodes = plan["nodes"] if isinstance(plan, dict) else plan.nodes
     return np.array([(n.get("centre") or n["point"]) if isinstance(n, dict) else n.point
                      for n in nodes], float)
@@ -316,14 +318,19 @@ def along_path_shortfall_mm(tip_mm: np.ndarray, points: np.ndarray, k: int) -> f
     return float(np.dot(points[k] - np.asarray(tip_mm, float), seg / norm))
 
 
-def _closest_on_polyline(p: np.ndarray, path: np.ndarray) -> tuple[float, float]:
-    """(distance, arc length of the closest point) of p to the polyline path (N, d)."""
+def _closest_on_polyline(p: np.ndarray, path: np.ndarray,
+                         open_start: bool = False) -> tuple[float, float]:
+    """(distance, arc length of the closest point) of p to the polyline path (N, d).
+    open_start: the first segment goes on behind the first point (arc length < 0 there)."""
     if len(path) == 1:
         return float(np.linalg.norm(p - path[0])), 0.0
     a, b = path[:-1], path[1:]
     ab = b - a
     seg = np.linalg.norm(ab, axis=1)
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(seg ** 2, 1e-12), 0.0, 1.0)
+    t_raw = np.einsum("ij,ij->i", p - a, ab) / np.maximum(seg ** 2, 1e-12)
+    t = np.clip(t_raw, 0.0, 1.0)
+    if open_start:
+        t[0] = min(t_raw[0], 1.0)
     d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
     i = int(np.argmin(d))
     return float(d[i]), float(seg[:i].sum() + t[i] * seg[i])
@@ -349,13 +356,15 @@ def beside_contact_mm(tip_px: np.ndarray, contact_px: np.ndarray, path_px: np.nd
 
 def along_path_shortfall_px(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> float:
     """How far (px) the tip's image lags behind node k along the projected path, its place
-    searched within SHORTFALL_WINDOW nodes of k (a plan may wander back over itself)."""
+    searched within SHORTFALL_WINDOW nodes of k (a plan may wander back over itself); a tip
+    behind the route's start lags by its distance behind it too (the first segment carried
+    on backwards: the tools start short of the first planned contact)."""
     path = np.asarray(path_px, float)
     i0 = max(0, k - SHORTFALL_WINDOW)
     sub = path[i0:k + SHORTFALL_WINDOW + 1]
     if len(sub) < 2:
         return 0.0
-    _d, s_tip = _closest_on_polyline(np.asarray(tip_px, float), sub)
+    _d, s_tip = _closest_on_polyline(np.asarray(tip_px, float), sub, open_start=i0 == 0)
     s_k = float(np.linalg.norm(np.diff(path[i0:k + 1], axis=0), axis=1).sum())
     return s_k - s_tip
 
@@ -446,16 +455,18 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
            path_px: np.ndarray | None = None, radius_mm: float | np.ndarray = 0.0,
            wrong_branch_mm: float = float("nan"),
-           contact_px: np.ndarray | None = None) -> Decision:
+           contact_px: np.ndarray | None = None,
+           arc_px: np.ndarray | None = None) -> Decision:
     """The loop's decision after executing the step that should bring the tip to node k.
 
     "In the right vessel" is judged in the image against the corridor of the whole planned
     route (`corridor_excess_mm`; points/path_px are the lumen centres beside the planned
     contacts, `radius_mm` the vessel radius per node or one for all): the planned contacts
-    hug one wall while the tools may ride the opposite one, and a plan may wander back over
+    lie on one wall while the tools may ride another, and a plan may wander back over
     itself. A tip in the corridor but behind or ahead of node k by more than correct_mm along
-    the path is corrected by insertion; a tip outside the corridor is retried (retract and
-    rotate) and then replanned; one more than max_deviation_mm outside the corridor holds.
+    the path (`arc_px` (N,2) px: the projected contacts, whose steps the insertions are;
+    None: path_px) is corrected by insertion; a tip outside the corridor is retried (retract
+    and rotate) and then replanned; one more than max_deviation_mm outside the corridor holds.
     So is a tip whose back-projection lies in a wrong branch, `wrong_branch_mm` outside the
     route's 3D corridor (`wrong_branch_excess_mm`), though its image is in the corridor.
     A tip on schedule but more than align_mm (and at most the vessel's diameter + the
@@ -488,15 +499,16 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
             return Decision("hold", k, f"tip not seen for {lost_for:.2f} s "
                             f"(limit {limits.tip_lost_s} s)", stop=TIP_LOST)
         return Decision("continue", k, "tip not seen this frame; coasting")
-    to_end = (along_path_shortfall_px(obs.tip_px, path_px, len(path_px) - 1) * mm_per_px
+    along = path_px if arc_px is None or path_px is None else np.asarray(arc_px, float)
+    to_end = (along_path_shortfall_px(obs.tip_px, along, len(along) - 1) * mm_per_px
               if path_px is not None and at_goal else 0.0)
     if at_goal and to_end <= limits.goal_mm:
         return Decision("goal", k, "tip inside the goal region", stop=GOAL)
     dev = deviation_mm(obs.tip_px, expected_px, mm_per_px)
     beyond = 0.0  # mm past the route's end, at the last step
     if path_px is not None:  # in the image: immune to the depth ambiguity of one view
-        short = along_path_shortfall_px(obs.tip_px, path_px, k) * mm_per_px
-        beyond = past_end_mm(obs.tip_px, path_px, mm_per_px) if last_step else 0.0
+        short = along_path_shortfall_px(obs.tip_px, along, k) * mm_per_px
+        beyond = past_end_mm(obs.tip_px, along, mm_per_px) if last_step else 0.0
         # past the end, the target vessel goes on: so does the corridor, along the last segment
         cor, rad = extended_route(path_px, radius_mm, max(beyond, 0.0) / mm_per_px)
         excess, side, tol = corridor_excess_mm(obs.tip_px, cor, rad, mm_per_px, limits)
@@ -522,7 +534,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
             return Decision("hold", k, f"{where} after {state.replans} replans", dev, short,
                             stop=DEVIATION)
         return Decision("replan", k, where, dev, short)
-    arc_mm = tip_arc_mm(path_px, k, short, mm_per_px) if path_px is not None else float("nan")
+    arc_mm = tip_arc_mm(along, k, short, mm_per_px) if path_px is not None else float("nan")
     buckled = state.feed_mm - (arc_mm - state.window_arc_mm)  # nan: no window open
     if buckled > limits.stall_mm and short > limits.correct_mm:
         stall = (f"tip stalls: {state.feed_mm:.1f} mm of wire fed, the tip advanced "
@@ -537,7 +549,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                             stop=DEVIATION, lag_mm=short)
         if state.catheter_follows and not np.isfinite(state.catheter_parked_mm):
             # a stall needs the tip's place along the projected route: path_px is given
-            to_end = tip_arc_mm(path_px, len(path_px) - 1, 0.0, mm_per_px) - arc_mm
+            to_end = tip_arc_mm(along, len(along) - 1, 0.0, mm_per_px) - arc_mm
             if to_end <= limits.park_within_mm:
                 return Decision("park", k, f"{stall}, {to_end:.1f} mm before the route's end: "
                                 "the catheter stays, the wire alone goes on", dev, short,
@@ -550,7 +562,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     # a tip ahead is never pulled back (that loses the gained route): when it has passed
     # later nodes, the remaining steps are re-issued from there (skip)
     if short < -limits.skip_mm and path_px is not None and not last_step:
-        j = node_reached(obs.tip_px, path_px, k)
+        j = node_reached(obs.tip_px, along, k)
         if j > k:
             return Decision("skip", k, f"tip {-short:.2f} mm ahead of node {k} along the path: "
                             f"continue from node {j}", dev, short, node=j)
@@ -569,7 +581,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         return Decision("correct", k, f"tip {dev:.2f} mm off, {short:+.2f} mm along the path",
                         dev, short, lag_mm=lag)
     if contact_px is not None and path_px is not None:
-        off = beside_contact_mm(obs.tip_px, contact_px, path_px, k, mm_per_px)
+        off = beside_contact_mm(obs.tip_px, contact_px, along, k, mm_per_px)
         r_k = float(np.atleast_1d(radius_mm)[min(k, np.size(radius_mm) - 1)])
         beside = limits.align_mm < off <= 2.0 * r_k + limits.lumen_margin_mm  # on the far wall
         if (beside and r_k <= limits.align_radius_mm and state.step_aligns == 0
@@ -812,7 +824,8 @@ class NavigationLoop:
                                             self.radii, lim) if obs.found else float("nan"))
             dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
                          self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
-                         self.points_px, self.radii, wrong, self.contacts_px[k])
+                         self.points_px, self.radii, wrong, self.contacts_px[k],
+                         self.contacts_px)
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
@@ -909,7 +922,7 @@ class NavigationLoop:
         if obs.found and obs.tip_px is not None and (
                 on_time or dec.kind == "skip" or not np.isfinite(st.window_arc_mm)):
             lag = dec.lag_mm if np.isfinite(dec.lag_mm) else dec.shortfall_mm  # as decided
-            st.window_arc_mm = tip_arc_mm(self.points_px, k, lag, self.mm_per_px)
+            st.window_arc_mm = tip_arc_mm(self.contacts_px, k, lag, self.mm_per_px)
             st.feed_mm = 0.0
 
     def _look(self, axes: dict) -> None:
@@ -962,8 +975,8 @@ class NavigationLoop:
         """`beside_contact_mm` of a tip (2,) px at node k (inf: unseen)."""
         if tip_px is None:
             return float("inf")
-        return beside_contact_mm(np.asarray(tip_px, float), self.contacts_px[k], self.points_px,
-                                 k, self.mm_per_px)
+        return beside_contact_mm(np.asarray(tip_px, float), self.contacts_px[k],
+                                 self.contacts_px, k, self.mm_per_px)
 
     def _back_axes(self, axes: dict) -> dict:
         """The target `retract_mm` behind the last step whose tip was in the route (both

@@ -117,7 +117,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 wrong = (wrong_branch_excess_mm(obs.tip_mm, in_wrong_branch, pts, r_k, limits)
                          if obs.found else float("nan"))
                 got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
-                             goal, k == len(pts) - 1, pts_px, r_k, wrong, contacts_px[k])
+                             goal, k == len(pts) - 1, pts_px, r_k, wrong, contacts_px[k],
+                             contacts_px)
             if got.kind == want["kind"]:
                 agree += 1
             else:

@@ -567,6 +567,41 @@ def test_shortfall_ignores_a_plan_that_wanders_back_over_itself():
     assert short == pytest.approx(0.0, abs=0.5)
 
 
+def test_progress_is_measured_along_the_planned_contacts_not_the_zigzag_of_centres():
+    """The lumen centres beside the contacts jump where the local radius does (an ostium):
+    here they zigzag back and forth along the vessel while the contacts advance 3 mm a node.
+    A tip on schedule at node 6's contact is on schedule along the contacts (arc_px); along
+    the centres it reads as 12 mm behind and would be pushed on."""
+    lim = L.LoopLimits()
+    contacts = np.array([[0.0, 0.0, 3.0 * i] for i in range(10)])
+    jitter = np.array([0.0, 4.0, -4.0, 5.0, -5.0, 6.0, -6.0, 4.0, -4.0, 0.0])
+    centres = contacts + np.stack([np.full(10, 10.0), np.zeros(10), jitter], axis=1)
+    st = L.LoopState()
+    tip = contacts[6]
+    obs = L.Observation(0.0, True, project(tip)[0], tip, 0, 0.0)
+    args = (obs, project(centres[6])[0], centres[6], centres, 6, MM_PER_PX, lim, st, 0.0,
+            False, False, project(centres), 12.0)
+    along_centres = L.decide(*args)
+    along_contacts = L.decide(*args, arc_px=project(contacts))
+    assert along_centres.kind == "correct"  # read as lagging: pushed on
+    assert along_contacts.kind == "continue"
+    assert abs(along_contacts.shortfall_mm) < 0.5
+
+
+def test_a_tip_behind_the_routes_start_lags_by_its_distance_behind_it():
+    """The tools start short of the first planned contact (the twin's pre-bent tip ends
+    some 7 mm before it): that gap is lag to be inserted, not a tip beside the route."""
+    pts = np.array([[0.0, 0.0, 4.0 * i] for i in range(8)])
+    px = project(pts)
+    behind = project(np.array([0.0, 0.0, -6.0]))[0]
+    assert L.along_path_shortfall_px(behind, px, 1) * MM_PER_PX == pytest.approx(10.0)
+    assert L.along_path_shortfall_px(behind, px, 2) * MM_PER_PX == pytest.approx(14.0)
+    # a node whose search window does not reach the start: its window's own start bounds it
+    assert L.along_path_shortfall_px(behind, px, 7) * MM_PER_PX == pytest.approx(24.0)
+    beside = project(np.array([6.0, 0.0, 0.0]))[0]
+    assert L.along_path_shortfall_px(beside, px, 1) * MM_PER_PX == pytest.approx(4.0)
+
+
 def test_plan_nodes_with_lumen_centres_are_compared_by_their_centres():
     plan = straight_plan()
     for n in plan["nodes"]:
