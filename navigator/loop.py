@@ -807,7 +807,7 @@ class NavigationLoop:
             if obs.found:
                 st.looks = 0
                 st.lost_at_edge = int(bool(self.near_edge(np.asarray(obs.tip_px, float))))
-            elif obs.meta.get("at_border"):  # the segmenter saw the wire run into the edge
+            elif obs.meta.get("at_border"):  # the segmenter saw the tools run into the edge
                 st.lost_at_edge = 1
             if not expect and not obs.found and obs.event == "":
                 st.blind_steps += 1

@@ -119,7 +119,7 @@ class Perception:
             self.on_frame(frame, det, track, tip_mm, timings)
         return Observation(frame.timestamp, found, tip_px, tip_mm, index, arrival,
                            meta={"timings": timings, "track": track.status,
-                                 "reason": det.reason, "at_border": det.reason == AT_BORDER,
+                                 "reason": det.reason, "at_border": det.reason.startswith(AT_BORDER),
                                  "folded": det.reason.startswith(FOLDED),
                                  "tip_from": None if not found else
                                  ("wire" if det.found else "catheter_end")})

@@ -6,7 +6,7 @@ import pytest
 from navigator.imaging import scenes
 from navigator.imaging.carm import load_carm
 from navigator.imaging.render import FluoroRenderer
-from navigator.imaging.segment import segment_wire
+from navigator.imaging.segment import AT_BORDER, CATHETER_ONLY, segment_wire
 
 WIRE_014, WIRE_035, CATH_5F, CATH_6F = 0.1778, 0.4445, 0.8333, 1.0
 
@@ -174,6 +174,23 @@ def test_wire_running_out_of_the_image_gives_no_tip_at_the_border():
     assert not truth.tip_visible
     det = segment_wire(img, carm.mm_per_px_at_isocentre)
     assert not det.found and "border" in det.reason
+
+
+def test_tools_running_out_of_the_image_at_both_ends_are_at_the_border():
+    """The catheter crosses the whole view, the wire's tip beyond it outside the image (a
+    wire pushed down the ascending aorta): the tip has left the view, reported as at the
+    border; a wire pulled back into a catheter that ends inside the image is not."""
+    carm = load_carm()
+    rend = FluoroRenderer(None, carm)
+    wire, cath = _vertical_tool(carm, -80.0, cath_row=-40.0)
+    img, truth = rend.render(wire, cath, WIRE_035, CATH_6F, noise="low", seed=4)
+    assert not truth.tip_visible
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert not det.found and det.reason.startswith(AT_BORDER), det.reason
+    wire, cath = _vertical_tool(carm, 420.0, cath_row=400.0)
+    img, _truth = rend.render(wire, cath, WIRE_035, CATH_6F, noise="low", seed=4)
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert not det.found and det.reason.startswith(CATHETER_ONLY), det.reason
 
 
 @pytest.mark.parametrize("seed", [1, 2])

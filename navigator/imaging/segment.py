@@ -913,9 +913,18 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         c0 = False
     if c1 and w1 < p.thin_end_ratio * w0:
         c1 = False
+    # a catheter seen without its wire, both of the path's ends at the border: the tools run
+    # on outside the image, and so does the tip beyond them
+    edge = p.profile_half_full + 4.0
+    through = all(min(q[0], q[1], w - 1 - q[0], h - 1 - q[1]) < edge for q in (path[0], path[-1]))
+
+    def catheter_only(why: str) -> str:
+        return f"{AT_BORDER} (the tools run out of the image at both ends)" if through else (
+            f"{CATHETER_ONLY} ({why})")
+
     if c0 and c1:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
-                             path, float("nan"), score, f"{CATHETER_ONLY} (both ends are catheter)", timings)
+                             path, float("nan"), score, catheter_only("both ends are catheter"), timings)
     if c0 or c1:
         # the catheter tip: where the samples turn from catheter-like to wire-like
         cf = (is_cath if c0 else is_cath[::-1]).astype(np.float64)
@@ -938,7 +947,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         has_cath = True
     elif float(np.median(width)) * mm_per_px > p.wire_max_fwhm_mm:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
-                             path, float("nan"), score, f"{CATHETER_ONLY} (catheter-wide everywhere)", timings)
+                             path, float("nan"), score, catheter_only("catheter-wide everywhere"), timings)
     else:                                         # no catheter seen: all wire
         has_cath, k0 = False, 0
         flip = _base_is_last(path, w, h, prior_tip_px, 15.0 / mm_per_px)
