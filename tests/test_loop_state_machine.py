@@ -937,6 +937,32 @@ def test_a_tip_lost_at_the_image_border_is_retracted_not_turned_in_place():
     assert any("image border" in d["reason"] for d in out.decisions if d["kind"] == "retry")
 
 
+def test_tools_seen_running_out_of_the_image_are_retracted_not_turned_in_place():
+    """The tip vanishes well inside the view (no near_edge), but the segmenter sees the tools
+    run out of the image (meta "at_border": a wire pushed out of the view in one step): the
+    loop retracts and rotates instead of turning the wire in place, and reaches the goal."""
+    clock, robot = Clock(), RollRobot()
+
+    class PushedOutOfView(TipFollowsInsertion):
+        def observe(self, after):
+            self.visible = lambda i: robot.insertion <= 10.0 or abs(robot.rotation - 15.0) < 1e-6
+            obs = super().observe(after)
+            if not obs.found and obs.event == "":
+                obs.meta["at_border"] = True
+            return obs
+
+    plan = straight_plan(n=5)
+    goal = np.asarray(plan["nodes"][-1]["point"], float)
+    loop = L.NavigationLoop(
+        robot, PushedOutOfView(robot, clock), plan, project, MM_PER_PX,
+        at_goal=lambda m, p: m is not None and np.linalg.norm(m - goal) < 0.5,
+        limits=L.LoopLimits(tip_lost_s=0.3), clock=clock, near_edge=lambda px: False)
+    out = loop.run()
+    kinds = [d["kind"] for d in out.decisions]
+    assert out.stop == L.GOAL
+    assert "retry" in kinds and "look" not in kinds
+
+
 class FoldsUnlessTurned(TipFollowsInsertion):
     """Past z = 10 mm the wire folds back on itself (perception reports no tip, "folded")
     unless it is rolled by `free` deg."""
