@@ -512,12 +512,15 @@ def _profile_stats_kernel(prof, bg, step):
     return cen, width, depth
 
 
+def _border_px(q, w: int, h: int) -> float:
+    """px from the point q (col, row) to the nearest edge of a w x h image."""
+    return min(q[0], q[1], w - 1 - q[0], h - 1 - q[1])
+
+
 def _base_is_last(path: np.ndarray, w: int, h: int, prior_tip_px, near_px: float) -> bool:
     """Without a catheter: the base is the end entering from the image border; else the end
     farther from the prior tip (when the prior is near one end); else the end nearer a border."""
-    def border(q):
-        return min(q[0], q[1], w - 1 - q[0], h - 1 - q[1])
-    b0, b1 = border(path[0]), border(path[-1])
+    b0, b1 = _border_px(path[0], w, h), _border_px(path[-1], w, h)
     if min(b0, b1) < 48.0 and max(b0, b1) > 3.0 * min(b0, b1) + 24.0:
         return b1 < b0
     if prior_tip_px is not None and np.isfinite(prior_tip_px).all():
@@ -913,18 +916,15 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         c0 = False
     if c1 and w1 < p.thin_end_ratio * w0:
         c1 = False
+    edge = p.profile_half_full + 4.0
     # a catheter seen without its wire, both of the path's ends at the border: the tools run
     # on outside the image, and so does the tip beyond them
-    edge = p.profile_half_full + 4.0
-    through = all(min(q[0], q[1], w - 1 - q[0], h - 1 - q[1]) < edge for q in (path[0], path[-1]))
-
-    def catheter_only(why: str) -> str:
-        return f"{AT_BORDER} (the tools run out of the image at both ends)" if through else (
-            f"{CATHETER_ONLY} ({why})")
-
+    out_of_view = max(_border_px(path[0], w, h), _border_px(path[-1], w, h)) < edge
+    through = f"{AT_BORDER} (the tools run out of the image at both ends)"
     if c0 and c1:
+        why = through if out_of_view else f"{CATHETER_ONLY} (both ends are catheter)"
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
-                             path, float("nan"), score, catheter_only("both ends are catheter"), timings)
+                             path, float("nan"), score, why, timings)
     if c0 or c1:
         # the catheter tip: where the samples turn from catheter-like to wire-like
         cf = (is_cath if c0 else is_cath[::-1]).astype(np.float64)
@@ -947,7 +947,8 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
         has_cath = True
     elif float(np.median(width)) * mm_per_px > p.wire_max_fwhm_mm:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
-                             path, float("nan"), score, catheter_only("catheter-wide everywhere"), timings)
+                             path, float("nan"), score,
+                             through if out_of_view else f"{CATHETER_ONLY} (catheter-wide everywhere)", timings)
     else:                                         # no catheter seen: all wire
         has_cath, k0 = False, 0
         flip = _base_is_last(path, w, h, prior_tip_px, 15.0 / mm_per_px)
@@ -964,7 +965,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     tip, tdir, contrast = _refine_tip(grey, wire, wire_width)
     if not np.isfinite(tip).all():
         tip, contrast = wire[-1], 0.0
-    if min(tip[0], tip[1], w - 1 - tip[0], h - 1 - tip[1]) < p.profile_half_full + 4.0 and not _tip_ends_inside(
+    if _border_px(tip, w, h) < edge and not _tip_ends_inside(
             tip, tdir, contrast, float(np.median(depth_grey[k0:][-8:])), w, h):
         # a tip at the border cannot be told from a wire that goes on outside the image,
         # unless the wire visibly ends, with background beyond it inside the image
