@@ -208,6 +208,21 @@ def observability(carm, min_exposed_mm: float = LoopLimits.min_exposed_mm,
     return observable
 
 
+# The first plan's route is framed at least this far inside the detector's edge (px, 16 mm
+# at the isocentre): a tip following a route along the edge leaves the view and comes back
+# until the loop holds "tip lost" (classic RCCA 42: a 306 mm plan down the ascending aorta
+# and back, framed 38 px from the edge).
+FRAME_MARGIN_PX = 80.0
+
+
+def frames_with_margin(carm, points, margin_px: float = FRAME_MARGIN_PX) -> bool:
+    """The points (N,3) mm, the view centred on them (`CArm.centred_on`), all project at
+    least `margin_px` inside the detector."""
+    pts = np.asarray(points, float).reshape(-1, 3)
+    c = carm.centred_on(pts)
+    return bool(np.all(in_detector(c, c.project(pts), margin_px)))
+
+
 def near_edge(carm, margin_px: float = 40.0):
     """near(px): the pixel lies within `margin_px` of the detector's edge (or outside it)."""
     return lambda px: not bool(in_detector(carm, px, margin_px))
@@ -381,6 +396,15 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
     # robot steps (eq. d_g, d_c, phi) for the kept plan only: they cost ~1.3 ms a plan
     return replace(p, steps=tuple(plan_steps(p.nodes)),
                    stats={**(p.stats or {}), "feasibility": tried})
+
+
+def first_plan(anatomy, target: str, seed: int, carm, margin_px: float = FRAME_MARGIN_PX):
+    """`make_plan` refusing routes the view (`carm`, centred on the route) cannot frame
+    `margin_px` inside the detector (`frames_with_margin`); when none passes, the best plan
+    regardless."""
+    p = make_plan(anatomy, target, seed, accept=lambda q: frames_with_margin(
+        carm, route_view_points(anatomy, q, target), margin_px))
+    return p if p.success else make_plan(anatomy, target, seed)
 
 
 def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -636,7 +660,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
     if view is not None:
         carm = carm.with_view(*map(float, view))
     say(f"planning {cfg.anatomy} -> {cfg.target.upper()}")
-    plan0 = make_plan(anatomy, cfg.target, cfg.seed)
+    plan0 = first_plan(anatomy, cfg.target, cfg.seed, carm)
     if not plan0.success:
         raise InputError(f"no plan to {cfg.target}: {plan0.reason}")
     carm = carm.centred_on(route_view_points(anatomy, plan0, cfg.target))

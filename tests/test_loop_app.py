@@ -416,3 +416,25 @@ def test_when_none_of_the_first_seeds_stays_in_the_lumen_more_are_tried(monkeypa
     _leaving_first(monkeypatch, A.PLAN_ATTEMPTS, by_mm=1.06)
     q = A.make_plan(bovine, "RCCA", 32, more_attempts=0)
     assert not q.success and len(q.stats["feasibility"]) == A.PLAN_ATTEMPTS
+
+
+def test_the_first_plan_is_one_the_view_frames_a_margin_inside_the_detector(classic):
+    carm = load_carm().with_view(45.0, 0.0)
+    mmpp = carm.mm_per_px_at_isocentre
+    centre = classic.vertices.mean(axis=0)
+    tall = [centre, centre + [0.0, 0.0, (1024 - 100) * mmpp]]   # framed 50 px from the edge
+    short = [centre, centre + [0.0, 0.0, 100.0]]
+    assert not A.frames_with_margin(carm, tall) and A.frames_with_margin(carm, short)
+    # classic RCCA seed 42: its shortest lumen-safe plan runs down the ascending aorta and
+    # back (306 mm), framed 38 px from the edge; the first plan is the shortest that frames
+    p = A.first_plan(classic, "RCCA", 42, carm)
+    assert p.success and A.frames_with_margin(carm, A.route_view_points(classic, p, "RCCA"))
+    tried = p.stats["feasibility"]
+    assert any(t.get("accepted") is False for t in tried)
+    kept = [t["length_mm"] for t in tried
+            if t.get("accepted") and t["excursion_mm"] <= A.MAX_EXCURSION_MM]
+    assert p.path_length_mm == pytest.approx(min(kept), abs=0.05)
+    # a margin no route meets: the best plan regardless, not none
+    anyway = A.first_plan(classic, "RCCA", 42, carm, margin_px=600.0)
+    assert anyway.success and anyway.path_length_mm == pytest.approx(
+        A.make_plan(classic, "RCCA", 42).path_length_mm)
