@@ -193,6 +193,31 @@ def test_tools_running_out_of_the_image_at_both_ends_are_at_the_border():
     assert not det.found and det.reason.startswith(CATHETER_ONLY), det.reason
 
 
+@pytest.mark.parametrize("gap_mm", [12.0, 30.0])
+def test_a_tool_looping_out_of_the_image_and_back_still_shows_its_tip(gap_mm):
+    """Wire buckled in the aorta (classic LCCA 42): the tools enter at the bottom, loop out
+    of the image's bottom edge and back, crossing themselves, and the wire runs on to its
+    tip inside the view. The longest skeleton path runs from border to border: not the
+    tools leaving the view, the tip is on a branch of the skeleton."""
+    from scipy.interpolate import splprep, splev
+
+    carm = load_carm()
+    rend = FluoroRenderer(None, carm)
+    knots = np.array([(660, 1100), (660, 900), (640, 780), (560, 700), (450, 680), (340, 720),
+                      (270, 820), (250, 950), (275, 1045), (330, 1050), (390, 980), (440, 850),
+                      (455, 760), (458, 700), (460, 600)], float)
+    tck, _u = splprep(knots.T, s=0)
+    pts = np.array([_at_px(carm, q) for q in np.array(splev(np.linspace(0, 1, 400), tck)).T])
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+    cath = pts[:np.searchsorted(s, s[-1] - gap_mm)]
+    img, truth = rend.render(scenes.resample(pts, 0.5), scenes.resample(cath, 0.5), WIRE_035,
+                             CATH_6F, noise="low", seed=4)
+    assert truth.tip_visible
+    det = segment_wire(img, carm.mm_per_px_at_isocentre)
+    assert det.found, det.reason
+    assert _err_mm(det, truth, carm) < 0.5
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_faint_wire_shaft_between_the_catheter_and_the_opaque_tip_is_bridged(classic, seed):
     # 0.014" wire, high noise over the contrast roadmap: the non-opaque shaft beyond the

@@ -81,6 +81,8 @@ class SegmentParams:
 AT_BORDER = "tip at the image border"  # not found: the wire runs into the image's edge
 CATHETER_ONLY = "only catheter visible"  # the reasons for a tool seen without its wire
 FOLDED = "wire folded back on itself"  # not found: the path ends at a loop's apex
+# not found: a catheter seen without its wire, both of the path's ends at the border
+THROUGH = f"{AT_BORDER} (the tools run out of the image at both ends)"
 
 
 @dataclass(frozen=True)
@@ -646,8 +648,9 @@ def segment_wire(image: np.ndarray, mm_per_px: float | None = None, *, prior_tip
     if length_mm < p.min_length_mm:
         return _not_found(f"tool only {length_mm:.1f} mm long", timings, mean_z, full)
     det = _split_and_refine(grey, full, mm_per_px, prior_tip_px, p, mean_z, timings)
-    if not det.found and "catheter" in det.reason:
+    if not det.found and (det.reason.startswith(CATHETER_ONLY) or det.reason == THROUGH):
         # the longest skeleton path may have missed the wire where the tool lies over itself
+        # (a loop of it can reach the border: that path then runs out of the image twice)
         det = _best_branch(det, grey, skel, path_rc, (x0, y0), (sx, sy), mm_per_px, work_mmpp,
                            prior_tip_px, p, mean_z, timings)
     if det.found:
@@ -920,9 +923,8 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     # a catheter seen without its wire, both of the path's ends at the border: the tools run
     # on outside the image, and so does the tip beyond them
     out_of_view = max(_border_px(path[0], w, h), _border_px(path[-1], w, h)) < edge
-    through = f"{AT_BORDER} (the tools run out of the image at both ends)"
     if c0 and c1:
-        why = through if out_of_view else f"{CATHETER_ONLY} (both ends are catheter)"
+        why = THROUGH if out_of_view else f"{CATHETER_ONLY} (both ends are catheter)"
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
                              path, float("nan"), score, why, timings)
     if c0 or c1:
@@ -948,7 +950,7 @@ def _split_and_refine(grey, full, mm_per_px, prior_tip_px, p: SegmentParams, sco
     elif float(np.median(width)) * mm_per_px > p.wire_max_fwhm_mm:
         return WireDetection(False, np.full(2, np.nan), np.zeros((0, 2)), np.full(2, np.nan), np.full(2, np.nan),
                              path, float("nan"), score,
-                             through if out_of_view else f"{CATHETER_ONLY} (catheter-wide everywhere)", timings)
+                             THROUGH if out_of_view else f"{CATHETER_ONLY} (catheter-wide everywhere)", timings)
     else:                                         # no catheter seen: all wire
         has_cath, k0 = False, 0
         flip = _base_is_last(path, w, h, prior_tip_px, 15.0 / mm_per_px)
