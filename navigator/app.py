@@ -624,8 +624,9 @@ def warm_up_perception(carm, samples=()) -> None:
     is timed (a kernel's first call costs 10-70 ms)."""
     import cv2
 
-    from navigator.imaging.segment import segment_wire
+    from navigator.imaging.segment import segment_wire, warm_up_branch_search
 
+    warm_up_branch_search()
     w, h = carm.detector_px
     mmpp = float(carm.mm_per_px_at_isocentre)
     r = lambda mm: max(1, int(round(mm / mmpp / 2)))  # noqa: E731 (px radius of a tool)

@@ -438,3 +438,23 @@ def test_the_first_plan_is_one_the_view_frames_a_margin_inside_the_detector(clas
     anyway = A.first_plan(classic, "RCCA", 42, carm, margin_px=600.0)
     assert anyway.success and anyway.path_length_mm == pytest.approx(
         A.make_plan(classic, "RCCA", 42).path_length_mm)
+
+
+def test_the_perception_warm_up_loads_every_kernel_a_frame_can_call():
+    """In a fresh process (other tests compile the kernels too): after the warm-up every
+    compiled function of the segmenter called from Python has its signature loaded."""
+    import subprocess
+    import sys
+
+    code = ("import numba\n"
+            "from navigator.app import warm_up_perception\n"
+            "from navigator.imaging import segment as S\n"
+            "from navigator.imaging.carm import load_carm\n"
+            "warm_up_perception(load_carm())\n"
+            "cold = [n for n in dir(S) if isinstance(getattr(S, n), numba.core.registry"
+            ".CPUDispatcher) and not getattr(S, n).signatures and n != '_bilinear']\n"
+            "print(cold)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

@@ -305,6 +305,12 @@ def _bfs_prev(mask, sy, sx):
     return prev
 
 
+def warm_up_branch_search() -> None:
+    """Load the kernel only the skeleton branch search runs (`_best_branch`; a first call in
+    a run, compiled or read from the cache, stalled a frame by 590 ms)."""
+    _bfs_prev(np.ones((4, 4), np.bool_)[1:-1, 1:-1], 0, 0)  # the layout a skeleton crop has
+
+
 def _branch_paths(skel: np.ndarray, path_rc: np.ndarray, min_branch: float) -> list:
     """Alternative tool paths on a skeleton whose longest path (path_rc, (K, 2) row, col) may
     have missed the wire: from either end of path_rc to every skeleton end point whose branch
