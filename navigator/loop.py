@@ -220,7 +220,7 @@ class LoopState:
 
 
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
-LOOK_EVENTS = ("decision", "retract_check", "align_check")
+LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
@@ -1058,6 +1058,8 @@ class NavigationLoop:
         while extra < lim.retract_max_mm:
             obs = self.observer.observe(after=self.clock())
             if not obs.found or obs.tip_px is None:
+                self._emit("retract_check", frame_index=obs.frame_index, tip_px=None,
+                           extra_mm=extra)
                 break
             excess, _side, tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
                                                    self.mm_per_px, lim)
@@ -1131,6 +1133,8 @@ class NavigationLoop:
         """A frame after the retraction; the next command is decided on it."""
         again = self.observer.observe(after=self.clock())
         self.fresh_arrival = again.arrival or None
+        self._emit("look_again", frame_index=again.frame_index,
+                   tip_px=None if again.tip_px is None else list(map(float, again.tip_px)))
         return again
 
     def _replan_from(self, obs: Observation, axes: dict, k: int) -> bool:

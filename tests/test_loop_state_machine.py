@@ -335,6 +335,33 @@ def test_a_replan_failing_in_a_wrong_branch_pulls_the_tools_out_of_it_and_plans_
     checks = [e for e in events if e["type"] == "retract_check"]
     assert [c["wrong_branch"] for c in checks] == [False, True, True, False]
     assert len({m[0] for m in robot.moves}) == len(robot.moves)
+    looked = [e["frame_index"] for e in events if e["type"] in L.LOOK_EVENTS]
+    assert sorted(looked) == list(range(1, loop.observer.i + 1))  # the replans' looks too
+
+
+def test_every_frame_the_loop_looks_at_is_logged_as_a_look_even_with_the_tip_hidden():
+    """A replay of the twin's mechanics solves once per logged look (`LOOK_EVENTS`): a
+    frame looked at but not logged (the tip hidden while the tools are pulled back) left
+    the replay a solve behind the run, and it drifted from the recorded truth from there."""
+    clock, robot = Clock(), FakeRobot()
+    events, off = [], []
+
+    class OffThenHidden(TipFollowsInsertion):
+        def observe(self, after):
+            self.lateral = 12.0 if robot.insertion > 10.0 and not off else 0.0
+            if self.lateral:
+                off.append(self.i + 1)
+            return super().observe(after)
+
+    obs = OffThenHidden(robot, clock, visible=lambda i: not off or i != off[0] + 1)
+    loop = make_loop(robot, obs, clock, plan=straight_plan(n=6), retract_mm=2.0)
+    loop.sink = events.append
+    out = loop.run()
+    assert out.stop == L.GOAL and len(off) == 1
+    hidden = [e for e in events if e["type"] == "retract_check" and e["tip_px"] is None]
+    assert [e["frame_index"] for e in hidden] == [off[0] + 1]
+    looked = [e["frame_index"] for e in events if e["type"] in L.LOOK_EVENTS]
+    assert sorted(looked) == list(range(1, obs.i + 1))
 
 
 def test_a_second_replan_in_a_shorter_new_plan_does_not_index_the_old_plans_steps():
