@@ -32,7 +32,9 @@ over from a turned base, up to max_replans. From the fifth retry on, the followi
 catheter comes CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the
 wire fed (stall_mm) is retried the same way, its useless insertion taken back, except within
 park_within_mm of the route's end: there the following catheter stays where it is and the
-wire alone goes on (park; both pushed together buckle in the arch). At most
+wire alone goes on (park; both pushed together buckle in the arch), and goes on again at a
+further stall there (a retry's pull-back lets the buckled wire spring the tip back out of
+the target vessel). At most
 max_blind_steps steps in a row run without seeing the tip. A wire the segmenter sees folded
 back on itself (obs.meta["folded"]: its path ends at the fold's apex) is retried at once,
 and held once the retries are spent. A tip on schedule in a narrow
@@ -547,7 +549,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                                 lag_mm=short)
             return Decision("hold", k, f"{why}, {state.replans} replans done", dev, short,
                             stop=DEVIATION, lag_mm=short)
-        if state.catheter_follows and not np.isfinite(state.catheter_parked_mm):
+        if state.catheter_follows:  # parked already: the wire goes on again (no retry)
             # a stall needs the tip's place along the projected route: path_px is given
             to_end = tip_arc_mm(along, len(along) - 1, 0.0, mm_per_px) - arc_mm
             if to_end <= limits.park_within_mm:

@@ -67,7 +67,11 @@ def test_without_parking_the_buckling_tools_are_retried_and_never_get_there():
     assert out.stop != L.GOAL and "park" not in kinds and "retry" in kinds
 
 
-def test_park_is_decided_only_near_the_end_for_a_following_catheter_not_yet_parked():
+def test_park_is_decided_only_near_the_end_for_a_following_catheter_parked_or_not():
+    """Parked already, a further stall goes on with the wire alone too: a retry's pull-back
+    let the wire buckled in the arch spring the tip back out of the target vessel (classic
+    LCCA 42 on the twin: 24 mm back for 36 mm of wire taken back, then held at the overfeed
+    limit; from that stall, 30 mm more wire alone reached the goal)."""
     pts = np.array([[0.0, 0, z] for z in range(0, 101, 10)])
     px = project(pts)
     lim = L.LoopLimits(stall_mm=6.0, park_within_mm=40.0)
@@ -83,7 +87,8 @@ def test_park_is_decided_only_near_the_end_for_a_following_catheter_not_yet_park
 
     assert decision(75.0) == "park"
     assert decision(45.0) == "retry"                       # 55 mm before the end
-    assert decision(75.0, catheter_parked_mm=50.0) == "retry"  # parked already
+    assert decision(75.0, catheter_parked_mm=50.0) == "park"   # parked already: on again
+    assert decision(45.0, catheter_parked_mm=50.0) == "retry"
     assert decision(75.0, catheter_follows=False) == "retry"
 
 
