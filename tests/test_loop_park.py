@@ -92,6 +92,27 @@ def test_park_is_decided_only_near_the_end_for_a_following_catheter_parked_or_no
     assert decision(75.0, catheter_follows=False) == "retry"
 
 
+def test_a_tip_caught_for_good_after_a_park_is_held_at_the_overfeed_limit():
+    """Parked, the wire alone goes on at every further stall, never beyond max_overfeed_mm
+    past the route's full insertion (40 mm): there the loop holds."""
+    class CaughtRobot(BucklingRobot):  # the wire alone does not move the tip past 30 mm
+        def move(self, target, move_id):
+            super().move(target, move_id)
+            self.insertion = min(self.tip, 30.0)
+
+    clock, robot = Clock(), CaughtRobot(stuck_mm=30.0)
+    loop = L.NavigationLoop(
+        robot, TipFollowsInsertion(robot, clock), following_plan(), project, MM_PER_PX,
+        at_goal=lambda tip_mm, tip_px: tip_mm is not None and tip_mm[2] >= 37.5,
+        limits=L.LoopLimits(stall_mm=6.0, park_within_mm=40.0, max_overfeed_mm=30.0,
+                            max_steps=200), clock=clock)
+    out = loop.run()
+    kinds = [d["kind"] for d in out.decisions]
+    assert out.stop == L.OVERFEED and robot.held
+    assert kinds.count("park") >= 2 and "retry" not in kinds
+    assert max(m[1].guidewire_insertion_mm for m in robot.moves) <= 40.0 + 30.0 + 1e-9
+
+
 def test_a_retry_or_a_new_plan_lets_the_catheter_follow_again():
     loop, robot = buckling_loop(park_within_mm=40.0)
     loop.state.catheter_parked_mm = 12.0

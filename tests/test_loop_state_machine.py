@@ -801,8 +801,10 @@ def test_a_stall_after_the_retries_replans_and_holds_once_the_replans_are_spent(
                 tip.stop_mm = 1e9
             return to_route(start_mm, direction)
 
+        # no park (the new plan's catheter follows): a stall near the end would go on with
+        # the wire alone, up to the overfeed limit (test_loop_park)
         out = make_loop(robot, tip, clock, replan=replan, correct_mm=0.5, max_retries=2,
-                        max_replans=2, stall_mm=3.0).run()
+                        max_replans=2, stall_mm=3.0, park_within_mm=0.0).run()
         kinds = [d["kind"] for d in out.decisions]
         assert kinds[:kinds.index("replan")].count("retry") == 2
         assert "does not advance" in out.decisions[kinds.index("replan")]["reason"]
