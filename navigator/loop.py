@@ -18,7 +18,10 @@ What the tip is compared with (all in the image, mm at the isocentre):
   corrected by inserting more (once per step, up to final_corrections at the last step,
   where a tip past the route's end is pulled back);
   ahead by more than skip_mm, the remaining steps resume from the node it has reached
-  (skip); short of the route's end it is never pulled back for being ahead.
+  (skip); short of the route's end it is never pulled back for being ahead. So they do
+  from a later node in a narrower vessel whose lumen holds the back-projected tip, clear
+  of the route's wider lumens (`branch_entered_node`): the tip has entered the vessel the
+  route turns into ahead of the plan (a route may pass an ostium and turn back into it).
 Leaving the corridor starts a closed-loop roll search (retry), and so does a tip whose
 back-projection lies in a wrong branch, wrong_branch_mm outside the route's 3D corridor
 (its image may still lie in the corridor): both tools are pulled back behind the last step
@@ -82,6 +85,10 @@ class LoopLimits:
 
     correct_mm: float = 2.0        # along-path lag above this: corrected by insertion
     skip_mm: float = 4.0           # tip this far ahead: the steps resume from its node
+    branch_narrow: float = 0.6     # a back-projected tip outside node k's lumen but inside
+                                   # that of a later node in a vessel at most this fraction
+                                   # as wide has entered the route's next branch early: the
+                                   # steps resume from that node
     replan_mm: float = 3.0         # above: replan from the observed tip
     max_deviation_mm: float = 35.0  # this far outside the route's corridor: hold (lost);
                                     # closer, retract and rotate (20 mm held 2 of 36 bench
@@ -452,6 +459,28 @@ def wrong_branch_excess_mm(tip_mm, in_wrong_branch: Callable, centres: np.ndarra
     return corridor_excess_mm(tip_mm, centres, radii_mm, 1.0, limits)[0]
 
 
+def branch_entered_node(tip_mm, centres: np.ndarray, radii_mm, k: int,
+                        limits: LoopLimits) -> int:
+    """The node j > k + 1 nearest the back-projected tip (3,) mm whose lumen (centre
+    `centres[j]` (N,3), radius `radii_mm[j]` + lumen_margin_mm, the radius at most
+    branch_narrow times node k's) holds it while it lies clear of every wider lumen of the
+    route (2 lumen_margin_mm outside): the tip has entered the narrower vessel the route
+    turns into there, ahead of the plan; -1: none (or no 3D estimate). Near an ostium the
+    ray's depth is ambiguous: on the twin, tips in the aorta beside the LCCA's ostium were
+    back-projected into the LCCA, up to 2.9 mm outside the aorta's lumen."""
+    r = np.atleast_1d(np.asarray(radii_mm, float))
+    if tip_mm is None or len(r) != len(centres) or k >= len(centres):
+        return -1
+    d = np.linalg.norm(np.asarray(centres, float) - np.asarray(tip_mm, float), axis=1)
+    m = limits.lumen_margin_mm
+    narrow = r <= limits.branch_narrow * r[k]
+    # clear of every wider lumen of the route: at an ostium the ray's depth is ambiguous
+    if np.any(~narrow & (d <= r + 2.0 * m)):
+        return -1
+    ahead = (np.arange(len(d)) > k + 1) & narrow & (d <= r + m)
+    return int(np.argmin(np.where(ahead, d, np.inf))) if ahead.any() else -1
+
+
 def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            points: np.ndarray, k: int, mm_per_px: float, limits: LoopLimits,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
@@ -536,6 +565,11 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
             return Decision("hold", k, f"{where} after {state.replans} replans", dev, short,
                             stop=DEVIATION)
         return Decision("replan", k, where, dev, short)
+    j = branch_entered_node(obs.tip_mm, points, radius_mm, k, limits)
+    if j > k and not last_step:
+        return Decision("skip", k, f"tip inside the lumen of node {j}, in the narrower vessel "
+                        f"the route turns into there: continue from node {j}", dev, short,
+                        node=j)
     arc_mm = tip_arc_mm(along, k, short, mm_per_px) if path_px is not None else float("nan")
     buckled = state.feed_mm - (arc_mm - state.window_arc_mm)  # nan: no window open
     if buckled > limits.stall_mm and short > limits.correct_mm:
