@@ -85,10 +85,10 @@ class LoopLimits:
 
     correct_mm: float = 2.0        # along-path lag above this: corrected by insertion
     skip_mm: float = 4.0           # tip this far ahead: the steps resume from its node
-    branch_narrow: float = 0.6     # a back-projected tip outside node k's lumen but inside
-                                   # that of a later node in a vessel at most this fraction
-                                   # as wide has entered the route's next branch early: the
-                                   # steps resume from that node
+    branch_narrow: float = 0.6     # a back-projected tip clear of the route's wider
+                                   # lumens but inside that of a later node in a vessel at
+                                   # most this fraction as wide as node k's has entered the
+                                   # route's next branch early: the steps resume from there
     replan_mm: float = 3.0         # above: replan from the observed tip
     max_deviation_mm: float = 35.0  # this far outside the route's corridor: hold (lost);
                                     # closer, retract and rotate (20 mm held 2 of 36 bench
