@@ -347,7 +347,7 @@ def plan_by(deadline: float | None, anatomy, target: str, start_point, start_dir
 def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction=None,
               max_iterations: int = 60_000, attempts: int = PLAN_ATTEMPTS,
               budget_s: float | None = None, accept=None,
-              more_attempts: int = PLAN_MORE_ATTEMPTS):
+              more_attempts: int = PLAN_MORE_ATTEMPTS, grown: dict | None = None):
     """The shortest of the planner's plans for seeds seed + 7919 i (i < attempts) whose
     segments stay inside the lumen (within MAX_EXCURSION_MM): RRT paths wander, and a rod
     pushed from the groin follows the shortest route far better than a detour over the
@@ -355,7 +355,8 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
     none does, the least bad one with `success` False. Every tried seed
     (excursion, length) is in `plan.stats["feasibility"]`. budget_s: stop trying (and
     growing) once this much wall time has passed (replanning). accept(plan) -> bool: a
-    further test a plan must pass (replanning: its route stays in the C-arm's view)."""
+    further test a plan must pass (replanning: its route stays in the C-arm's view).
+    grown: {seed: plan} of plans already grown from the same start, reused and filled in."""
     from navigator.kinematics import plan_steps
     from navigator.planning.planner import PlannerParams
 
@@ -368,8 +369,12 @@ def make_plan(anatomy, target: str, seed: int, start_point=None, start_direction
         if i >= attempts and best is not None:
             break
         s = seed + 7919 * i
-        p = plan_by(deadline, anatomy, target, start_point, start_direction,
-                    PlannerParams(seed=s, max_iterations=max_iterations))
+        p = None if grown is None else grown.get(s)
+        if p is None:
+            p = plan_by(deadline, anatomy, target, start_point, start_direction,
+                        PlannerParams(seed=s, max_iterations=max_iterations))
+        if grown is not None:
+            grown[s] = p
         if not p.success:
             tried.append({"seed": s, "success": False})
             continue
@@ -402,9 +407,10 @@ def first_plan(anatomy, target: str, seed: int, carm, margin_px: float = FRAME_M
     """`make_plan` refusing routes the view (`carm`, centred on the route) cannot frame
     `margin_px` inside the detector (`frames_with_margin`); when none passes, the best plan
     regardless."""
+    grown: dict = {}  # the fallback looks again at the plans grown, not grows them again
     p = make_plan(anatomy, target, seed, accept=lambda q: frames_with_margin(
-        carm, route_view_points(anatomy, q, target), margin_px))
-    return p if p.success else make_plan(anatomy, target, seed)
+        carm, route_view_points(anatomy, q, target), margin_px), grown=grown)
+    return p if p.success else make_plan(anatomy, target, seed, grown=grown)
 
 
 def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

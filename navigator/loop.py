@@ -228,6 +228,11 @@ class LoopState:
     step_aligns: int = 0           # ... at the current step
 
 
+def _floats(v) -> list[float] | None:
+    """A vector as a JSON list of floats (None stays None)."""
+    return None if v is None else [float(x) for x in v]
+
+
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
 LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
@@ -864,8 +869,8 @@ class NavigationLoop:
                          self.contacts_px)
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
-                       tip_px=None if obs.tip_px is None else list(map(float, obs.tip_px)),
-                       tip_mm=None if obs.tip_mm is None else list(map(float, obs.tip_mm)),
+                       tip_px=_floats(obs.tip_px),
+                       tip_mm=_floats(obs.tip_mm),
                        expected_px=list(map(float, self.points_px[k])), state=self._counters(),
                        radius_mm=float(self.radii[k]), wrong_branch_mm=wrong,
                        clock={"now": now, "last_seen": st.last_seen, "last_frame": st.last_frame})
@@ -995,7 +1000,7 @@ class NavigationLoop:
             tip = seen.tip_px if seen.found else None
             errors[off] = self._contact_error(tip, k)
             self._emit("align_check", frame_index=seen.frame_index, roll_offset_deg=off,
-                       tip_px=None if tip is None else list(map(float, tip)),
+                       tip_px=_floats(tip),
                        contact_error_mm=errors[off])
         best = min(errors, key=lambda o: errors[o])
         if not errors[best] <= ALIGN_GAIN * errors[0.0]:  # no clear gain: keep the roll it had
@@ -1170,7 +1175,7 @@ class NavigationLoop:
         again = self.observer.observe(after=self.clock())
         self.fresh_arrival = again.arrival or None
         self._emit("look_again", frame_index=again.frame_index,
-                   tip_px=None if again.tip_px is None else list(map(float, again.tip_px)))
+                   tip_px=_floats(again.tip_px))
         return again
 
     def _replan_from(self, obs: Observation, axes: dict, k: int) -> bool:
