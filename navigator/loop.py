@@ -37,7 +37,9 @@ wire fed (stall_mm) is retried the same way, its useless insertion taken back, e
 park_within_mm of the route's end: there the following catheter stays where it is and the
 wire alone goes on (park; both pushed together buckle in the arch), and goes on again at a
 further stall there (a retry's pull-back lets the buckled wire spring the tip back out of
-the target vessel). At most
+the target vessel), the catheter first brought up park_catch_up_mm over the held wire
+while its tip is seen in the route's last vessel (the wire pushed alone drags it back
+out; from the aorta, pushed, it loops there). At most
 max_blind_steps steps in a row run without seeing the tip. A wire the segmenter sees folded
 back on itself (obs.meta["folded"]: its path ends at the fold's apex) is retried at once,
 and held once the retries are spent. A tip on schedule in a narrow
@@ -46,15 +48,17 @@ planned wall contact (the paper's tracking error) is aligned: both tools are tur
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
 it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
-the vessel); a retry takes that turn back before its roll search. A tip in the goal region
-(`at_goal`) is at the goal only within goal_mm of the route's end along the projected
-route (a target running along the beam projects a tip short of it inside its ball); else
-its lag is corrected on. Every target is clamped to the start configuration before it is
+the vessel); not within align_end_mm of the route's end, where the goal lies ahead; a
+retry takes that turn back before its roll search. A tip in the goal region (`at_goal`) is
+at the goal only within goal_mm of the route's end along the projected route (a target
+running along the beam projects a tip short of it inside its ball); else its lag is
+corrected on. Every target is clamped to the start configuration before it is
 sent, split into moves of bounded size, and never sent twice in a row; move ids are unique.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Protocol, Sequence
@@ -137,6 +141,10 @@ class LoopLimits:
                                    # the projected route): the following catheter stays
                                    # where it is and the wire alone goes on (the two pushed
                                    # together buckle in the arch)
+    park_catch_up_mm: float = 20.0  # at a further stall, parked, with the catheter's tip
+                                    # seen catch_up_depth_mm into the route's last vessel:
+                                    # it first catches up this far over the wire (`_park`)
+    catch_up_depth_mm: float = 10.0  # (pushed from the aorta, it loops there)
     wrong_branch_mm: float = 1.0   # a back-projected tip in a wrong branch (an avoid region)
                                    # this far outside the route's 3D corridor (vessel radius
                                    # + lumen_margin_mm) is off the route, though its image
@@ -148,6 +156,10 @@ class LoopLimits:
                                    # turned through ALIGN_ROLLS_DEG and kept at the roll that
                                    # brings the tip nearest the contact (once per step)
     max_aligns: int = 12           # alignments per run
+    align_end_mm: float = 10.0     # ... none this near the route's end (along the projected
+                                   # route): the goal lies just ahead, and a turn there can
+                                   # let the tip slide back (classic LCCA 106: 7 mm back, then
+                                   # caught; without the turn 6 mm of wire reached the goal)
     splice: bool = True            # a new plan keeps the old route behind its start
                                    # (`splice_plan`)
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
@@ -234,7 +246,7 @@ def _floats(v) -> list[float] | None:
 
 
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
-LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again")
+LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
@@ -486,6 +498,15 @@ def branch_entered_node(tip_mm, centres: np.ndarray, radii_mm, k: int,
     return int(np.argmin(np.where(ahead, d, np.inf))) if ahead.any() else -1
 
 
+def target_vessel_node(radii_mm, narrow: float) -> int:
+    """The first node of the route's last vessel: the last node whose radius (`radii_mm`
+    (N,) mm) is at most `narrow` times its predecessor's (an ostium); 0 when none is, or
+    the radius is one for all."""
+    r = np.atleast_1d(np.asarray(radii_mm, float))
+    drops = np.flatnonzero(r[1:] <= narrow * r[:-1])
+    return int(drops[-1]) + 1 if len(drops) else 0
+
+
 def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            points: np.ndarray, k: int, mm_per_px: float, limits: LoopLimits,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
@@ -507,10 +528,11 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     route's 3D corridor (`wrong_branch_excess_mm`), though its image is in the corridor.
     A tip on schedule but more than align_mm (and at most the vessel's diameter + the
     lumen margin) across the route from the step's planned wall contact (`contact_px` (2,)
-    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm is aligned (turned
-    onto that wall), once per step. At the last step a tip more than goal_mm past the
-    route's end (`past_end_mm`; the corridor carried on along the last segment) is pulled
-    back by a damped part of the overshoot. A wire seen folded (obs.meta["folded"]) is
+    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm, more than
+    align_end_mm before the route's end, is aligned (turned onto that wall), once per
+    step. At the last step a tip more than goal_mm past the route's end (`past_end_mm`;
+    the corridor carried on along the last segment) is pulled back by a damped part of the
+    overshoot. A wire seen folded (obs.meta["folded"]) is
     retried, held once the retries are spent."""
     if not obs.found:
         lost_for = now - state.last_seen
@@ -576,6 +598,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                         f"the route turns into there: continue from node {j}", dev, short,
                         node=j)
     arc_mm = tip_arc_mm(along, k, short, mm_per_px) if path_px is not None else float("nan")
+    left_mm = (tip_arc_mm(along, len(along) - 1, 0.0, mm_per_px) - arc_mm
+               if path_px is not None else float("nan"))  # the route left ahead of the tip
     buckled = state.feed_mm - (arc_mm - state.window_arc_mm)  # nan: no window open
     if buckled > limits.stall_mm and short > limits.correct_mm:
         stall = (f"tip stalls: {state.feed_mm:.1f} mm of wire fed, the tip advanced "
@@ -590,9 +614,8 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                             stop=DEVIATION, lag_mm=short)
         if state.catheter_follows:  # parked already: the wire goes on again (no retry)
             # a stall needs the tip's place along the projected route: path_px is given
-            to_end = tip_arc_mm(along, len(along) - 1, 0.0, mm_per_px) - arc_mm
-            if to_end <= limits.park_within_mm:
-                return Decision("park", k, f"{stall}, {to_end:.1f} mm before the route's end: "
+            if left_mm <= limits.park_within_mm:
+                return Decision("park", k, f"{stall}, {left_mm:.1f} mm before the route's end: "
                                 "the catheter stays, the wire alone goes on", dev, short,
                                 lag_mm=short)
         # only wire fed can be taken back: a tip seen behind where the window opened (the
@@ -626,7 +649,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         r_k = float(np.atleast_1d(radius_mm)[min(k, np.size(radius_mm) - 1)])
         beside = limits.align_mm < off <= 2.0 * r_k + limits.lumen_margin_mm  # on the far wall
         if (beside and r_k <= limits.align_radius_mm and state.step_aligns == 0
-                and state.aligns < limits.max_aligns):
+                and state.aligns < limits.max_aligns and not left_mm <= limits.align_end_mm):
             return Decision("align", k, f"tip {off:.2f} mm beside the planned wall contact of "
                             f"node {k} (limit {limits.align_mm} mm): turn onto that wall",
                             dev, short)
@@ -736,6 +759,7 @@ class NavigationLoop:
         self.plan = plan
         ex = plan.get("execution", {}) if isinstance(plan, dict) else {}
         self.state.catheter_follows = ex.get("follow_gap_mm") is not None
+        self.follow_gap_mm = float(ex.get("follow_gap_mm") or 0.0)
         # step indices belong to a plan: no step of this one has had its tip in the route
         # yet, and its roll search starts afresh
         self.state.good_step, self.state.trouble_step, self.state.retries = -1, -1, 0
@@ -912,8 +936,8 @@ class NavigationLoop:
             elif dec.kind == "look":
                 self._look(axes)  # the next pass sends the same step, turned
             elif dec.kind == "park":  # from this step on the wire alone goes on
-                st.catheter_parked_mm = sent["catheter_insertion_mm"]
-                self._emit("park", catheter_insertion_mm=st.catheter_parked_mm)
+                if self._park(obs, sent):
+                    arrival = None  # the catch-up came between that frame and the next
             elif dec.kind == "retry":
                 st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
                 self._retry(axes)
@@ -965,6 +989,57 @@ class NavigationLoop:
             lag = dec.lag_mm if np.isfinite(dec.lag_mm) else dec.shortfall_mm  # as decided
             st.window_arc_mm = tip_arc_mm(self.contacts_px, k, lag, self.mm_per_px)
             st.feed_mm = 0.0
+
+    def _park(self, obs: Observation, sent: dict) -> bool:
+        """Park the following catheter at its insertion in `sent` (the axes of the step that
+        stalled). Parked already, with its tip seen in `obs` catch_up_depth_mm into the
+        route's last vessel, it first catches up park_catch_up_mm over the held wire
+        (`_catch_up`); True when it did. On the twin a catheter pushed from the aorta loops
+        there and pulls the wire back (classic LCCA 2 and 4: the tip from 94 to 78 mm into
+        the LCCA, and out of the view)."""
+        st = self.state
+        moved, depth = False, self._catheter_depth_mm(obs)
+        if not np.isfinite(st.catheter_parked_mm):
+            st.catheter_parked_mm = sent["catheter_insertion_mm"]
+        elif depth >= self.limits.catch_up_depth_mm:
+            moved = self._catch_up(self.limits.park_catch_up_mm)
+        self._emit("park", catheter_insertion_mm=st.catheter_parked_mm,
+                   catheter_depth_mm=depth if np.isfinite(depth) else None)
+        return moved
+
+    def _catheter_depth_mm(self, obs: Observation) -> float:
+        """mm along the projected route (lumen centres) from the first node of its last
+        vessel (`target_vessel_node`) to the catheter tip seen in `obs`, within that
+        vessel's corridor; -inf: not seen, outside it, or a route with no such vessel."""
+        c = obs.meta.get("catheter_tip_px")
+        first = target_vessel_node(self.radii, self.limits.branch_narrow)
+        if c is None or not np.all(np.isfinite(c)) or first == 0:
+            return -math.inf
+        d, s = _closest_on_polyline(np.asarray(c, float), self.points_px[first:])
+        r = float(np.max(self.radii[first:]))
+        tol = max(self.limits.replan_mm,
+                  self.limits.radius_fraction * r + self.limits.lumen_margin_mm)
+        return s * self.mm_per_px if d * self.mm_per_px <= tol else -math.inf
+
+    def _catch_up(self, mm: float) -> bool:
+        """Advance the parked catheter `mm` over the wire, held (never nearer the wire's
+        insertion than twice the plan's follow gap), and look ("catch_up"): the wire pushed
+        alone drags a parked catheter back out of the target vessel (classic LCCA 99 on the
+        twin: its tip from 53 mm into the LCCA back to the aorta, and the wire's tip caught
+        89 mm in; from its second park, 20 mm of catheter first reached the goal)."""
+        st = self.state
+        here = dict(st.last_axes)
+        cath = min(st.catheter_parked_mm + mm, here["guidewire_insertion_mm"]
+                   - 2.0 * self.follow_gap_mm)
+        if cath <= st.catheter_parked_mm:
+            return False
+        st.catheter_parked_mm = cath
+        self._command(dict(here, catheter_insertion_mm=cath),
+                      f"plan{st.replans}-catch-up-c{st.commands}", None)
+        seen = self.observer.observe(after=self.clock())
+        self._emit("catch_up", frame_index=seen.frame_index, catheter_insertion_mm=cath,
+                   tip_px=_floats(seen.tip_px if seen.found else None))
+        return True
 
     def _look(self, axes: dict) -> None:
         """The tip is hidden (a hook pointing along the beam looks like the catheter's end):

@@ -121,6 +121,7 @@ class Perception:
                            meta={"timings": timings, "track": track.status,
                                  "reason": det.reason, "at_border": det.reason.startswith(AT_BORDER),
                                  "folded": det.reason.startswith(FOLDED),
+                                 "catheter_tip_px": det.catheter_tip_px,
                                  "tip_from": None if not found else
                                  ("wire" if det.found else "catheter_end")})
 

@@ -123,3 +123,72 @@ def test_a_retry_or_a_new_plan_lets_the_catheter_follow_again():
     loop.state.catheter_parked_mm = 12.0
     loop._set_plan(following_plan())
     assert np.isnan(loop.state.catheter_parked_mm)
+
+
+def test_the_route_last_vessel_starts_at_its_last_ostium():
+    assert L.target_vessel_node([13.0, 13.2, 3.7, 3.5, 3.2], 0.6) == 2
+    assert L.target_vessel_node([13.0, 6.0, 5.0, 2.9, 2.8], 0.6) == 3  # aorta, BCA, RCCA
+    assert L.target_vessel_node([12.0, 11.0, 10.0], 0.6) == 0          # no ostium
+    assert L.target_vessel_node(2.0, 0.6) == 0                         # one radius for all
+
+
+class SeesCatheter(TipFollowsInsertion):
+    """... and shows the catheter's tip at its insertion, `seen` None (not seen) or z < 0
+    (seen that far behind it)."""
+
+    def __init__(self, robot, clock, behind_mm):
+        super().__init__(robot, clock)
+        self.behind = behind_mm
+
+    def observe(self, after):
+        obs = super().observe(after)
+        tip = [0.0, 0.0, self.robot.cath - (self.behind or 0.0)]
+        obs.meta["catheter_tip_px"] = None if self.behind is None else project(tip)[0]
+        return obs
+
+
+def ostium_plan(n=11, gap_mm=10.0):
+    """following_plan through an ostium at node 3 (12 mm): radius 12 mm before, 3 mm on."""
+    plan = following_plan(n=n, gap_mm=gap_mm)
+    for i, node in enumerate(plan["nodes"]):
+        node["centre"], node["radius_mm"] = list(node["point"]), 12.0 if i < 3 else 3.0
+    return plan
+
+
+@pytest.mark.parametrize("behind_mm", [0.0, None, 12.0])
+def test_parked_a_further_stall_first_brings_the_catheter_up_over_the_held_wire(behind_mm):
+    """Classic LCCA 99 on the twin: the wire pushed alone dragged the parked catheter from
+    53 mm into the LCCA back to the aorta, and the tip was caught 89 mm in. From the state
+    at its second park, the catheter 31 mm in, 20 mm of catheter over the wire, then the
+    wire, reached the goal. A catheter seen in the aorta (classic LCCA 2 and 4), or not
+    seen, is not pushed: from there it loops in the aorta and pulls the wire back."""
+    class CaughtRobot(BucklingRobot):
+        def move(self, target, move_id):
+            super().move(target, move_id)
+            self.insertion = min(self.tip, 30.0)
+
+    clock, robot = Clock(), CaughtRobot(stuck_mm=30.0)
+    lim = L.LoopLimits(stall_mm=6.0, park_within_mm=40.0, max_overfeed_mm=60.0,
+                       park_catch_up_mm=10.0, catch_up_depth_mm=10.0, max_steps=200)
+    events = []
+    loop = L.NavigationLoop(
+        robot, SeesCatheter(robot, clock, behind_mm), ostium_plan(), project, MM_PER_PX,
+        at_goal=lambda tip_mm, tip_px: False, limits=lim, clock=clock,
+        sink=lambda e: events.append((e["type"], e)))
+    out = loop.run()
+    parks = [d["catheter_insertion_mm"] for k, d in events if k == "park"]
+    assert out.stop == L.OVERFEED and len(parks) >= 3
+    ups = [b - a for a, b in zip(parks, parks[1:])]
+    catch = [i for i, (mid, _m) in enumerate(robot.moves) if "catch-up" in mid]
+    if behind_mm != 0.0:  # not seen, or seen at 29.6 - 12 mm: 5.6 mm past the ostium
+        assert catch == [] and all(u == 0.0 for u in ups)
+        return
+    assert all(-1e-9 <= u <= 10.0 + 1e-9 for u in ups) and ups.count(pytest.approx(10.0)) >= 2
+    moves = [m[1] for m in robot.moves]
+    n_up = sum(u > 1e-9 for u in ups)  # a park with the wire too near the catheter: none
+    assert len(catch) == n_up >= 2 and sum(k == "catch_up" for k, _d in events) == n_up
+    for i in catch:  # the wire held, the catheter up, twice the follow gap behind the wire
+        wire = moves[i].guidewire_insertion_mm
+        assert wire == pytest.approx(moves[i - 1].guidewire_insertion_mm)
+        assert moves[i].catheter_insertion_mm > moves[i - 1].catheter_insertion_mm
+        assert moves[i].catheter_insertion_mm <= wire - 20.0 + 1e-9
