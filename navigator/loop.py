@@ -39,7 +39,7 @@ wire alone goes on (park; both pushed together buckle in the arch), and goes on 
 further stall there (a retry's pull-back lets the buckled wire spring the tip back out of
 the target vessel), the catheter first brought up park_catch_up_mm over the held wire
 while its tip is seen in the route's last vessel (the wire pushed alone drags it back
-out; from the aorta, pushed, it loops there). At most
+out; from the aorta, pushed, it loops there), max_catch_ups times per run. At most
 max_blind_steps steps in a row run without seeing the tip. A wire the segmenter sees folded
 back on itself (obs.meta["folded"]: its path ends at the fold's apex) is retried at once,
 and held once the retries are spent. A tip on schedule in a narrow
@@ -48,9 +48,9 @@ planned wall contact (the paper's tracking error) is aligned: both tools are tur
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
 it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
-the vessel); not within align_end_mm of the route's end, where the goal lies ahead; a
-retry takes that turn back before its roll search. A tip in the goal region (`at_goal`) is
-at the goal only within goal_mm of the route's end along the projected route (a target
+the vessel); a retry takes that turn back before its roll search. A tip in the goal
+region (`at_goal`) is at the goal only within goal_mm of the route's end along the
+projected route (a target
 running along the beam projects a tip short of it inside its ball); else its lag is
 corrected on. Every target is clamped to the start configuration before it is
 sent, split into moves of bounded size, and never sent twice in a row; move ids are unique.
@@ -145,6 +145,8 @@ class LoopLimits:
                                     # seen catch_up_depth_mm into the route's last vessel:
                                     # it first catches up this far over the wire (`_park`)
     catch_up_depth_mm: float = 10.0  # (pushed from the aorta, it loops there)
+    max_catch_ups: int = 1         # catch-ups per run: each pulls the wire's tip back
+                                   # 5-10 mm on the twin
     wrong_branch_mm: float = 1.0   # a back-projected tip in a wrong branch (an avoid region)
                                    # this far outside the route's 3D corridor (vessel radius
                                    # + lumen_margin_mm) is off the route, though its image
@@ -156,10 +158,6 @@ class LoopLimits:
                                    # turned through ALIGN_ROLLS_DEG and kept at the roll that
                                    # brings the tip nearest the contact (once per step)
     max_aligns: int = 12           # alignments per run
-    align_end_mm: float = 10.0     # ... none this near the route's end (along the projected
-                                   # route): the goal lies just ahead, and a turn there can
-                                   # let the tip slide back (classic LCCA 106: 7 mm back, then
-                                   # caught; without the turn 6 mm of wire reached the goal)
     splice: bool = True            # a new plan keeps the old route behind its start
                                    # (`splice_plan`)
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
@@ -238,6 +236,7 @@ class LoopState:
     aligns: int = 0                # roll alignments onto the planned wall so far
     align_offset_deg: float = 0.0  # the part of roll_offset_deg the alignments turned
     step_aligns: int = 0           # ... at the current step
+    catch_ups: int = 0             # the parked catheter brought up over the held wire
 
 
 def _floats(v) -> list[float] | None:
@@ -528,11 +527,10 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     route's 3D corridor (`wrong_branch_excess_mm`), though its image is in the corridor.
     A tip on schedule but more than align_mm (and at most the vessel's diameter + the
     lumen margin) across the route from the step's planned wall contact (`contact_px` (2,)
-    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm, more than
-    align_end_mm before the route's end, is aligned (turned onto that wall), once per
-    step. At the last step a tip more than goal_mm past the route's end (`past_end_mm`;
-    the corridor carried on along the last segment) is pulled back by a damped part of the
-    overshoot. A wire seen folded (obs.meta["folded"]) is
+    px, `beside_contact_mm`) in a vessel of radius <= align_radius_mm is aligned (turned
+    onto that wall), once per step. At the last step a tip more than goal_mm past the
+    route's end (`past_end_mm`; the corridor carried on along the last segment) is pulled
+    back by a damped part of the overshoot. A wire seen folded (obs.meta["folded"]) is
     retried, held once the retries are spent."""
     if not obs.found:
         lost_for = now - state.last_seen
@@ -649,7 +647,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         r_k = float(np.atleast_1d(radius_mm)[min(k, np.size(radius_mm) - 1)])
         beside = limits.align_mm < off <= 2.0 * r_k + limits.lumen_margin_mm  # on the far wall
         if (beside and r_k <= limits.align_radius_mm and state.step_aligns == 0
-                and state.aligns < limits.max_aligns and not left_mm <= limits.align_end_mm):
+                and state.aligns < limits.max_aligns):
             return Decision("align", k, f"tip {off:.2f} mm beside the planned wall contact of "
                             f"node {k} (limit {limits.align_mm} mm): turn onto that wall",
                             dev, short)
@@ -704,6 +702,7 @@ class Outcome:
     latencies_ms: list[float]
     replan_ms: list[float]
     commands: int = 0              # moves sent (split parts, retries and corrections included)
+    catch_ups: int = 0             # parked catheter brought up over the held wire
 
     @property
     def success(self) -> bool:
@@ -817,7 +816,8 @@ class NavigationLoop:
         self.idle()
         return Outcome(stop, reason, self.state.step, self.state.corrections,
                        self.state.replans, self.decisions, self.wall() - w0,
-                       self.latencies_ms, self.replan_ms, self.state.commands)
+                       self.latencies_ms, self.replan_ms, self.state.commands,
+                       self.state.catch_ups)
 
     def _command(self, axes: dict, move_id: str, arrival: float | None) -> dict:
         """Send one target (split into moves of at most max_rotation_step_deg and
@@ -1001,7 +1001,8 @@ class NavigationLoop:
         moved, depth = False, self._catheter_depth_mm(obs)
         if not np.isfinite(st.catheter_parked_mm):
             st.catheter_parked_mm = sent["catheter_insertion_mm"]
-        elif depth >= self.limits.catch_up_depth_mm:
+        elif (depth >= self.limits.catch_up_depth_mm
+              and st.catch_ups < self.limits.max_catch_ups):
             moved = self._catch_up(self.limits.park_catch_up_mm)
         self._emit("park", catheter_insertion_mm=st.catheter_parked_mm,
                    catheter_depth_mm=depth if np.isfinite(depth) else None)
@@ -1034,6 +1035,7 @@ class NavigationLoop:
         if cath <= st.catheter_parked_mm:
             return False
         st.catheter_parked_mm = cath
+        st.catch_ups += 1
         self._command(dict(here, catheter_insertion_mm=cath),
                       f"plan{st.replans}-catch-up-c{st.commands}", None)
         seen = self.observer.observe(after=self.clock())

@@ -60,7 +60,7 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     an = run_analysis([rec], out=rec / "analysis").summary["pooled"]
     row.update({k: s[k] for k in ("stop", "true_success", "true_success_faces", "duration_s",
                                   "corrections", "replans", "aligns",
-                                  "commands",
+                                  "catch_ups", "commands",
                                   "latency_ms_median", "latency_ms_max", "replan_ms_max",
                                   "latency_over_budget",
                                   "true_tip_error_mm_max", "steps", "frames")})
@@ -144,6 +144,7 @@ def _agg(rows: list[dict]) -> dict:
             "corrections_mean": stat("corrections", np.mean),
             "replans_mean": stat("replans", np.mean),
             "aligns_mean": stat("aligns", np.mean),
+            "catch_ups_mean": stat("catch_ups", np.mean),
             "latency_ms_median": stat("latency_ms_median", np.median),
             "latency_ms_max": stat("latency_ms_max", max),
             "commands_over_latency_budget": stat("latency_over_budget", sum),

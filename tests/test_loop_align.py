@@ -44,15 +44,6 @@ def test_a_tip_on_the_far_wall_of_a_narrow_vessel_is_aligned_once_per_step():
     assert decide_at(-2.0, align_mm=float("inf")).kind == "continue"        # switched off
 
 
-def test_no_tip_is_aligned_near_the_route_end():
-    """Classic LCCA 106 on the twin: a turn 9 mm before the route's end let the tip slide
-    7 mm back, where it was caught; without it 6 mm of wire reached the goal."""
-    assert decide_at(-2.0, align_end_mm=15.0).kind == "align"      # 16 mm of route ahead
-    assert decide_at(-2.0, align_end_mm=17.0).kind == "continue"
-    assert decide_at(-2.0, z=7.0, align_end_mm=12.0).kind == "align"     # 3 mm on: 13 ahead
-    assert decide_at(-2.0, z=7.0, align_end_mm=15.0).kind == "continue"
-
-
 def test_the_lag_along_the_route_does_not_count_as_beside_the_contact():
     # on the contact's side of the lumen but 1.9 mm behind node 1: a correction's business
     assert decide_at(WALL_MM, z=4.0 - 1.9).kind == "continue"

@@ -155,13 +155,16 @@ def ostium_plan(n=11, gap_mm=10.0):
     return plan
 
 
-@pytest.mark.parametrize("behind_mm", [0.0, None, 12.0])
-def test_parked_a_further_stall_first_brings_the_catheter_up_over_the_held_wire(behind_mm):
+@pytest.mark.parametrize("behind_mm,max_ups", [(0.0, 1), (0.0, 3), (None, 3), (12.0, 3)])
+def test_parked_a_further_stall_first_brings_the_catheter_up_over_the_held_wire(behind_mm,
+                                                                                max_ups):
     """Classic LCCA 99 on the twin: the wire pushed alone dragged the parked catheter from
     53 mm into the LCCA back to the aorta, and the tip was caught 89 mm in. From the state
     at its second park, the catheter 31 mm in, 20 mm of catheter over the wire, then the
     wire, reached the goal. A catheter seen in the aorta (classic LCCA 2 and 4), or not
-    seen, is not pushed: from there it loops in the aorta and pulls the wire back."""
+    seen, is not pushed: from there it loops in the aorta and pulls the wire back. At most
+    max_catch_ups per run (classic LCCA 42: a second one pulled the tip back from 2.5 to
+    9 mm before the goal)."""
     class CaughtRobot(BucklingRobot):
         def move(self, target, move_id):
             super().move(target, move_id)
@@ -169,7 +172,8 @@ def test_parked_a_further_stall_first_brings_the_catheter_up_over_the_held_wire(
 
     clock, robot = Clock(), CaughtRobot(stuck_mm=30.0)
     lim = L.LoopLimits(stall_mm=6.0, park_within_mm=40.0, max_overfeed_mm=60.0,
-                       park_catch_up_mm=10.0, catch_up_depth_mm=10.0, max_steps=200)
+                       park_catch_up_mm=10.0, catch_up_depth_mm=10.0, max_catch_ups=max_ups,
+                       max_steps=200)
     events = []
     loop = L.NavigationLoop(
         robot, SeesCatheter(robot, clock, behind_mm), ostium_plan(), project, MM_PER_PX,
@@ -181,12 +185,13 @@ def test_parked_a_further_stall_first_brings_the_catheter_up_over_the_held_wire(
     ups = [b - a for a, b in zip(parks, parks[1:])]
     catch = [i for i, (mid, _m) in enumerate(robot.moves) if "catch-up" in mid]
     if behind_mm != 0.0:  # not seen, or seen at 29.6 - 12 mm: 5.6 mm past the ostium
-        assert catch == [] and all(u == 0.0 for u in ups)
+        assert catch == [] and all(u == 0.0 for u in ups) and out.catch_ups == 0
         return
-    assert all(-1e-9 <= u <= 10.0 + 1e-9 for u in ups) and ups.count(pytest.approx(10.0)) >= 2
+    assert all(-1e-9 <= u <= 10.0 + 1e-9 for u in ups)
     moves = [m[1] for m in robot.moves]
     n_up = sum(u > 1e-9 for u in ups)  # a park with the wire too near the catheter: none
-    assert len(catch) == n_up >= 2 and sum(k == "catch_up" for k, _d in events) == n_up
+    assert len(catch) == n_up == out.catch_ups == sum(k == "catch_up" for k, _d in events)
+    assert n_up == min(max_ups, 2)  # 2 further parks here with room for the catheter
     for i in catch:  # the wire held, the catheter up, twice the follow gap behind the wire
         wire = moves[i].guidewire_insertion_mm
         assert wire == pytest.approx(moves[i - 1].guidewire_insertion_mm)
