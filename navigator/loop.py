@@ -48,11 +48,10 @@ planned wall contact (the paper's tracking error) is aligned: both tools are tur
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
 it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
-the vessel); a retry takes that turn back before its roll search. A tip in the goal
-region (`at_goal`) is at the goal only within goal_mm of the route's end along the
-projected route (a target
-running along the beam projects a tip short of it inside its ball); else its lag is
-corrected on. Every target is clamped to the start configuration before it is
+the vessel); a retry takes that turn back before its roll search. A tip in the goal region
+(`at_goal`) is at the goal only within goal_mm of the route's end along the projected
+route (a target running along the beam projects a tip short of it inside its ball); else
+its lag is corrected on. Every target is clamped to the start configuration before it is
 sent, split into moves of bounded size, and never sent twice in a row; move ids are unique.
 """
 
@@ -443,6 +442,13 @@ def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
     return i0 + int(np.searchsorted(s, s_tip + 1e-9, side="right")) - 1
 
 
+def corridor_half_width_mm(radius_mm, limits: LoopLimits):
+    """The route corridor's half width (mm) about a vessel of radius `radius_mm` (mm,
+    scalar or array): radius_fraction of it + lumen_margin_mm, at least replan_mm."""
+    return np.maximum(limits.replan_mm, limits.radius_fraction * np.asarray(radius_mm, float)
+                      + limits.lumen_margin_mm)
+
+
 def corridor_excess_mm(tip_px: np.ndarray, path_px: np.ndarray, radii_mm: np.ndarray,
                        mm_per_px: float, limits: LoopLimits) -> tuple[float, float, float]:
     """(excess, lateral, tolerance) mm: how far the tip lies outside the corridor of the whole
@@ -454,13 +460,13 @@ def corridor_excess_mm(tip_px: np.ndarray, path_px: np.ndarray, radii_mm: np.nda
     r = np.broadcast_to(np.asarray(radii_mm, float), (len(P),))
     if len(P) == 1:
         d = float(np.linalg.norm(p - P[0])) * mm_per_px
-        tol = max(limits.replan_mm, limits.radius_fraction * r[0] + limits.lumen_margin_mm)
+        tol = float(corridor_half_width_mm(r[0], limits))
         return d - tol, d, tol
     a, ab = P[:-1], np.diff(P, axis=0)
     t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum((ab ** 2).sum(1), 1e-12), 0, 1)
     d = np.linalg.norm(a + t[:, None] * ab - p, axis=1) * mm_per_px
     rad = (1 - t) * r[:-1] + t * r[1:]
-    tol = np.maximum(limits.replan_mm, limits.radius_fraction * rad + limits.lumen_margin_mm)
+    tol = corridor_half_width_mm(rad, limits)
     i = int(np.argmin(d - tol))
     return float(d[i] - tol[i]), float(d[i]), float(tol[i])
 
@@ -573,7 +579,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                  if obs.tip_mm is not None else 0.0)
         r = float(np.max(np.atleast_1d(radius_mm)))
         side = dev
-        tol = max(limits.replan_mm, limits.radius_fraction * r + limits.lumen_margin_mm)
+        tol = float(corridor_half_width_mm(r, limits))
         excess = side - tol
     if excess > limits.max_deviation_mm:
         return Decision("hold", k, f"tip {excess:.2f} mm outside the route's corridor (limit "
@@ -596,8 +602,6 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                         f"the route turns into there: continue from node {j}", dev, short,
                         node=j)
     arc_mm = tip_arc_mm(along, k, short, mm_per_px) if path_px is not None else float("nan")
-    left_mm = (tip_arc_mm(along, len(along) - 1, 0.0, mm_per_px) - arc_mm
-               if path_px is not None else float("nan"))  # the route left ahead of the tip
     buckled = state.feed_mm - (arc_mm - state.window_arc_mm)  # nan: no window open
     if buckled > limits.stall_mm and short > limits.correct_mm:
         stall = (f"tip stalls: {state.feed_mm:.1f} mm of wire fed, the tip advanced "
@@ -612,8 +616,9 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                             stop=DEVIATION, lag_mm=short)
         if state.catheter_follows:  # parked already: the wire goes on again (no retry)
             # a stall needs the tip's place along the projected route: path_px is given
-            if left_mm <= limits.park_within_mm:
-                return Decision("park", k, f"{stall}, {left_mm:.1f} mm before the route's end: "
+            to_end = tip_arc_mm(along, len(along) - 1, 0.0, mm_per_px) - arc_mm
+            if to_end <= limits.park_within_mm:
+                return Decision("park", k, f"{stall}, {to_end:.1f} mm before the route's end: "
                                 "the catheter stays, the wire alone goes on", dev, short,
                                 lag_mm=short)
         # only wire fed can be taken back: a tip seen behind where the window opened (the
@@ -1017,9 +1022,7 @@ class NavigationLoop:
         if c is None or not np.all(np.isfinite(c)) or first == 0:
             return -math.inf
         d, s = _closest_on_polyline(np.asarray(c, float), self.points_px[first:])
-        r = float(np.max(self.radii[first:]))
-        tol = max(self.limits.replan_mm,
-                  self.limits.radius_fraction * r + self.limits.lumen_margin_mm)
+        tol = float(corridor_half_width_mm(np.max(self.radii[first:]), self.limits))
         return s * self.mm_per_px if d * self.mm_per_px <= tol else -math.inf
 
     def _catch_up(self, mm: float) -> bool:
