@@ -50,8 +50,9 @@ it nearest the contact is kept if it halves the distance (the paper's rotations,
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
 the vessel); a retry takes that turn back before its roll search. A tip in the goal region
 (`at_goal`) is at the goal only within goal_mm of the route's end along the projected
-route (a target running along the beam projects a tip short of it inside its ball); else
-its lag is corrected on. Every target is clamped to the start configuration before it is
+route (a target running along the beam projects a tip short of it inside its ball), or
+once goal_stall_mm more wire has been fed there than it advanced (the wall holds it short;
+pushed on, it springs past the goal); else its lag is corrected on. Every target is clamped to the start configuration before it is
 sent, split into moves of bounded size, and never sent twice in a row; move ids are unique.
 """
 
@@ -100,6 +101,10 @@ class LoopLimits:
                                    # is no further than this behind the route's end along the
                                    # projected route (where the target runs along the beam, a
                                    # tip short of the goal can project inside its ball)
+    goal_stall_mm: float = 8.0     # ... or, in the goal region, when this much more wire has
+                                   # been fed than the tip advanced since it was last on
+                                   # schedule: held there by the wall, pushed on it only
+                                   # buckles until it springs past the goal
     tip_lost_s: float = 1.5        # tip not seen this long: hold
     no_frame_s: float = 2.0        # no frame this long: hold
     move_timeout_s: float = 30.0
@@ -566,6 +571,13 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
               if path_px is not None and at_goal else 0.0)
     if at_goal and to_end <= limits.goal_mm:
         return Decision("goal", k, "tip inside the goal region", stop=GOAL)
+    if at_goal and path_px is not None:
+        advanced = tip_arc_mm(along, len(along) - 1, to_end, mm_per_px) - state.window_arc_mm
+        if state.feed_mm - advanced > limits.goal_stall_mm:  # nan (no window open): False
+            return Decision("goal", k, f"tip inside the goal region, {to_end:.1f} mm short of "
+                            f"the route's end and held there: {state.feed_mm:.1f} mm of wire "
+                            f"fed, the tip advanced {advanced:.1f} mm", stop=GOAL,
+                            shortfall_mm=to_end)
     dev = deviation_mm(obs.tip_px, expected_px, mm_per_px)
     beyond = 0.0  # mm past the route's end, at the last step
     if path_px is not None:  # in the image: immune to the depth ambiguity of one view

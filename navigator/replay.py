@@ -27,6 +27,7 @@ def _limits(session: dict) -> LoopLimits:
     if raw:  # recorded before a limit existed: its rule was not applied then
         raw.setdefault("wrong_branch_mm", math.inf)
         raw.setdefault("align_mm", math.inf)
+        raw.setdefault("goal_stall_mm", math.inf)
     return LoopLimits(**raw) if raw else LoopLimits()
 
 

@@ -158,6 +158,42 @@ def test_the_loop_pushes_a_slipping_tip_from_the_goal_balls_edge_to_the_goal():
     assert out_off.stop == L.GOAL and end - tip_off > 2.0  # stopped at the ball's edge
 
 
+class TipHeldAt(TipFollowsInsertion):
+    """The tip follows the insertion up to `held_z` mm, where the wall holds it."""
+
+    def __init__(self, robot, clock, held_z):
+        super().__init__(robot, clock)
+        self.held_z = held_z
+
+    def observe(self, after):
+        obs = super().observe(after)
+        tip = np.array([0.0, 0.0, min(self.robot.insertion, self.held_z)])
+        return L.Observation(obs.timestamp, True, project(tip)[0], tip, obs.frame_index,
+                             obs.arrival)
+
+
+def test_a_tip_held_short_in_the_goal_region_is_at_the_goal_once_goal_stall_mm_is_fed():
+    """A tip held 3 mm short of the route's end (goal_mm 2) inside the goal ball: the last
+    step's corrections feed wire it does not follow; once goal_stall_mm more has been fed
+    than it advanced, it is at the goal (pushed on, it only buckles the wire)."""
+    end = 16.0
+
+    def run(**limits):
+        clock, robot = Clock(), FakeRobot()
+        loop = make_loop(robot, TipHeldAt(robot, clock, end - 3.0), clock, **limits)
+        loop.at_goal = lambda tip_mm, tip_px: abs(tip_mm[2] - end) <= 5.0
+        return loop.run(), robot
+
+    out, robot = run(goal_stall_mm=8.0)
+    assert out.stop == L.GOAL and "held there" in out.reason
+    fed = robot.insertion - 12.0  # since the tip was last on schedule, at node 3
+    assert 8.0 < fed - 1.0 <= 8.0 + 0.6 * 3.0 + 1e-9  # it advanced 1 mm; one correction more
+    out_off, robot_off = run(goal_stall_mm=float("inf"))
+    assert out_off.stop == L.STEPS_EXHAUSTED  # the final corrections all spent on it
+    assert out_off.corrections == L.LoopLimits().final_corrections
+    assert robot_off.insertion > robot.insertion + 10.0
+
+
 def test_insertion_slip_is_corrected_by_extra_insertion_and_reaches_goal():
     clock, robot = Clock(), FakeRobot()
     out = make_loop(robot, TipFollowsInsertion(robot, clock, gain=0.8), clock,

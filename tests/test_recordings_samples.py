@@ -38,6 +38,7 @@ def test_a_recording_made_before_a_rule_existed_replays_with_that_rule_off():
 
     old = _limits({"configuration": {"limits": {"correct_mm": 2.5, "tip_lost_s": None}}})
     assert old.wrong_branch_mm == math.inf and old.correct_mm == 2.5
+    assert old.goal_stall_mm == math.inf
     assert old.tip_lost_s == math.inf
     assert _limits({}).wrong_branch_mm == LoopLimits().wrong_branch_mm
     # goal_mm was recorded as None (unused) before the along-route goal test: off
