@@ -52,8 +52,9 @@ the vessel); a retry takes that turn back before its roll search. A tip in the g
 (`at_goal`) is at the goal only within goal_mm of the route's end along the projected
 route (a target running along the beam projects a tip short of it inside its ball), or
 once goal_stall_mm more wire has been fed there than it advanced (the wall holds it short;
-pushed on, it springs past the goal); else its lag is corrected on. Every target is clamped to the start configuration before it is
-sent, split into moves of bounded size, and never sent twice in a row; move ids are unique.
+pushed on, it springs past the goal); else its lag is corrected on. Every target is
+clamped to the start configuration before it is sent, split into moves of bounded size,
+and never sent twice in a row; move ids are unique.
 """
 
 from __future__ import annotations
@@ -542,7 +543,9 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     onto that wall), once per step. At the last step a tip more than goal_mm past the
     route's end (`past_end_mm`; the corridor carried on along the last segment) is pulled
     back by a damped part of the overshoot. A wire seen folded (obs.meta["folded"]) is
-    retried, held once the retries are spent."""
+    retried, held once the retries are spent. A tip in the goal region (`at_goal`) is at the
+    goal within goal_mm of the route's end, or when goal_stall_mm more wire has been fed
+    than it advanced along the route since the stall window opened (held short by the wall)."""
     if not obs.found:
         lost_for = now - state.last_seen
         if obs.event in ("lost", "end") or now - state.last_frame > limits.no_frame_s:
