@@ -448,6 +448,12 @@ def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
     return i0 + int(np.searchsorted(s, s_tip + 1e-9, side="right")) - 1
 
 
+def buckled_mm(state: LoopState, arc_mm: float) -> float:
+    """mm of guidewire fed since the stall window opened beyond the tip's advance along the
+    projected route to `arc_mm` (`tip_arc_mm`); nan while no window is open."""
+    return state.feed_mm - (arc_mm - state.window_arc_mm)
+
+
 def corridor_half_width_mm(radius_mm, limits: LoopLimits):
     """The route corridor's half width (mm) about a vessel of radius `radius_mm` (mm,
     scalar or array): radius_fraction of it + lumen_margin_mm, at least replan_mm."""
@@ -575,11 +581,11 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
     if at_goal and to_end <= limits.goal_mm:
         return Decision("goal", k, "tip inside the goal region", stop=GOAL)
     if at_goal and path_px is not None:
-        advanced = tip_arc_mm(along, len(along) - 1, to_end, mm_per_px) - state.window_arc_mm
-        if state.feed_mm - advanced > limits.goal_stall_mm:  # nan (no window open): False
+        held = buckled_mm(state, tip_arc_mm(along, len(along) - 1, to_end, mm_per_px))
+        if held > limits.goal_stall_mm:  # nan (no window open): False
             return Decision("goal", k, f"tip inside the goal region, {to_end:.1f} mm short of "
                             f"the route's end and held there: {state.feed_mm:.1f} mm of wire "
-                            f"fed, the tip advanced {advanced:.1f} mm", stop=GOAL,
+                            f"fed, the tip advanced {state.feed_mm - held:.1f} mm", stop=GOAL,
                             shortfall_mm=to_end)
     dev = deviation_mm(obs.tip_px, expected_px, mm_per_px)
     beyond = 0.0  # mm past the route's end, at the last step
@@ -617,7 +623,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                         f"the route turns into there: continue from node {j}", dev, short,
                         node=j)
     arc_mm = tip_arc_mm(along, k, short, mm_per_px) if path_px is not None else float("nan")
-    buckled = state.feed_mm - (arc_mm - state.window_arc_mm)  # nan: no window open
+    buckled = buckled_mm(state, arc_mm)
     if buckled > limits.stall_mm and short > limits.correct_mm:
         stall = (f"tip stalls: {state.feed_mm:.1f} mm of wire fed, the tip advanced "
                  f"{arc_mm - state.window_arc_mm:.1f} mm")
