@@ -294,6 +294,26 @@ def inside_point(anatomy, p: np.ndarray, depth_mm: float = 1.0) -> np.ndarray:
     return q[0] - depth_mm * S.normals[int(face[0])]
 
 
+def replan_start(anatomy, tip_mm: np.ndarray, direction: np.ndarray,
+                 max_flight_mm: float | None = None) -> np.ndarray:
+    """(3,) mm: where a replan starts from a back-projected tip (on or near the wall):
+    `inside_point`, so the planner's start node is the first wall contact along
+    `direction` (the route's), unless that contact lies more than max_flight_mm (default
+    REPLAN_MAX_FLIGHT_MM) ahead; then the tip's own wall point, where the start node snaps."""
+    from navigator.planning.planner import context
+    from navigator.planning.start import start_node
+
+    limit = REPLAN_MAX_FLIGHT_MM if max_flight_mm is None else max_flight_mm
+    p = inside_point(anatomy, tip_mm)
+    try:
+        q, _f, _n = start_node(context(anatomy).S, p, direction)
+    except InputError:  # the axis leaves through an open end: the wall point, as below
+        q = None
+    if q is not None and float(np.linalg.norm(q - p)) <= limit:
+        return p
+    return inside_point(anatomy, tip_mm, depth_mm=0.0)
+
+
 def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndarray:
     """(N-1,) mm: how far each straight segment between consecutive plan nodes leaves the
     lumen (0: inside; the deepest sample outside the wall otherwise)."""
@@ -320,6 +340,11 @@ MAX_EXCURSION_MM = 1.0
 PLAN_ATTEMPTS = 4
 PLAN_MORE_ATTEMPTS = 8  # when none of the first PLAN_ATTEMPTS passes: up to this many more
 REPLAN_ATTEMPTS = 2
+# A replan's start node is the first wall contact along the route's direction from the tip
+# (the wire flies until it touches the wall), unless that is farther than this: then the
+# tip's own wall point (classic LCCA 97 on the twin: from a tip at the BCA's origin the
+# contact lay 66 mm up the RCCA, and the plan came back down from there in one 100 mm step)
+REPLAN_MAX_FLIGHT_MM = 40.0
 LATENCY_BUDGET_MS = 50.0  # frame arrival to command out (issue: per-frame latency budget)
 PLAN_CHUNK = 1000        # iterations grown between two looks at the deadline
 
@@ -734,7 +759,8 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         def replan(start_mm, direction):
             try:
                 # two seeds at most, within replan_budget_s: the replan budget is 50 ms
-                p = make_plan(anatomy, cfg.target, cfg.seed + 1, inside_point(anatomy, start_mm),
+                start = replan_start(anatomy, start_mm, direction)
+                p = make_plan(anatomy, cfg.target, cfg.seed + 1, start,
                               direction, cfg.replan_iterations, attempts=REPLAN_ATTEMPTS,
                               more_attempts=0,
                               budget_s=cfg.replan_budget_s, accept=in_view)

@@ -54,7 +54,9 @@ route (a target running along the beam projects a tip short of it inside its bal
 once goal_stall_mm more wire has been fed there than it advanced (the wall holds it short;
 pushed on, it springs past the goal); else its lag is corrected on. Every target is
 clamped to the start configuration before it is sent, split into moves of bounded size,
-and never sent twice in a row; move ids are unique.
+and never sent twice in a row; move ids are unique. A plan step sent as several moves has
+the tip looked at between them (watch_steps): once it is seen off the route, or run into
+the image border, the rest of the step is not sent and the step is decided from there.
 """
 
 from __future__ import annotations
@@ -120,6 +122,11 @@ class LoopLimits:
     retract_max_mm: float = 40.0   # seen outside the route (at most this much further)
     max_rotation_step_deg: float = 90.0  # larger rotations are sent as several moves
     max_insertion_step_mm: float = 20.0  # and so are larger insertions
+    watch_steps: bool = True       # a plan step sent in several moves has the tip looked at
+                                   # after each ("watch"): seen off the route (outside its
+                                   # corridor, deep in a wrong branch) or run into the image
+                                   # border, the rest is not sent (a replanned launch of
+                                   # 100 mm pushed the wire 83 mm into the RCCA unseen)
     radius_fraction: float = 1.0   # sideways tolerance: this fraction of the vessel radius
     lumen_margin_mm: float = 2.0   # ... plus this (registration error, wire on the far wall)
     max_corrections: int = 200
@@ -134,8 +141,9 @@ class LoopLimits:
                                    # caught, the wire buckling behind it): retract and rotate
                                    # instead of pushing on; replan once the retries are
                                    # spent, hold once the replans are too
-    max_steps: int = 500           # commands sent, corrections included (400 held 7 of 180
-                                   # benchmark runs; 3 of them reach the goal by 484)
+    max_steps: int = 1000          # commands sent, corrections included (500 held 10 of
+                                   # 288 benchmark runs, 9 of them LCCA roll searches; given
+                                   # 1000, 7 reached the goal, by 741; 400 held 7 of 180)
     max_overfeed_mm: float = 100.0  # no wire insertion sent this far beyond the route's full
                                     # insertion (its last step's): hold, the extra length
                                     # only buckles behind the tip (failed twin runs fed
@@ -250,7 +258,7 @@ def _floats(v) -> list[float] | None:
 
 
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
-LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up")
+LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up", "watch")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
@@ -845,9 +853,12 @@ class NavigationLoop:
                        self.latencies_ms, self.replan_ms, self.state.commands,
                        self.state.catch_ups)
 
-    def _command(self, axes: dict, move_id: str, arrival: float | None) -> dict:
+    def _command(self, axes: dict, move_id: str, arrival: float | None,
+                 watch: bool = False) -> dict:
         """Send one target (split into moves of at most max_rotation_step_deg and
-        max_insertion_step_mm) and wait for each; returns the axes sent (limits applied)."""
+        max_insertion_step_mm) and wait for each; returns the axes sent (limits applied).
+        watch (with watch_steps): after each move but the last that inserts the wire, look at
+        the tip (`_watched`) and stop there when it has left the route."""
         from navigator.robot.base import AxisPositions
 
         st = self.state
@@ -863,11 +874,12 @@ class NavigationLoop:
         if all(abs(axes[a] - prev[a]) < 1e-6 for a in AXES) and st.last_axes is not None:
             self._emit("skipped", move_id=move_id, reason="same target as the last move")
             return st.last_axes
-        st.feed_mm += axes["guidewire_insertion_mm"] - prev["guidewire_insertion_mm"]
         turn = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_deg"))
         push = max(abs(axes[a] - prev[a]) for a in AXES if a.endswith("_mm"))
         parts = max(1, int(np.ceil(turn / self.limits.max_rotation_step_deg)),
                     int(np.ceil(push / self.limits.max_insertion_step_mm)))
+        feeds = axes["guidewire_insertion_mm"] > prev["guidewire_insertion_mm"]
+        watch = watch and feeds and self.limits.watch_steps
         for i in range(1, parts + 1):
             target = {a: prev[a] + (axes[a] - prev[a]) * i / parts for a in AXES}
             mid = move_id if i == parts else f"{move_id}-part{i}"
@@ -877,8 +889,22 @@ class NavigationLoop:
             st.commands += 1
             self.idle()
             self.robot.wait_idle(self.limits.move_timeout_s)
+            if watch and i < parts and not self._watched(mid, i, parts):
+                axes = target
+                break
+        st.feed_mm += axes["guidewire_insertion_mm"] - prev["guidewire_insertion_mm"]
         st.last_axes = dict(axes)
         return st.last_axes
+
+    def _watched(self, move_id: str, part: int, parts: int) -> bool:
+        """Look at the tip between the moves of a step sent in parts ("watch"): False when it
+        is seen off the route (`_on_route`) or lost at the image border."""
+        obs = self.observer.observe(after=self.clock())
+        on = self._on_route(obs) if obs.found else not obs.meta.get("at_border", False)
+        self._emit("watch", frame_index=obs.frame_index, move_id=move_id, part=part,
+                   parts=parts, tip_px=_floats(obs.tip_px if obs.found else None),
+                   on_route=bool(on))
+        return bool(on)
 
     def _observe_until_decided(self, t_cmd: float, k: int,
                                axes: dict) -> tuple[Observation, Decision]:
@@ -944,7 +970,7 @@ class NavigationLoop:
                                   f"route's full insertion (limit {lim.max_overfeed_mm:g} mm):"
                                   " the extra length buckles behind the tip")
             sent = self._command(axes, f"plan{st.replans}-step{st.step}-c{st.commands}",
-                                 arrival)
+                                 arrival, watch=True)
             obs, dec = self._observe_until_decided(self.clock(), k, sent)
             arrival = obs.arrival or self.wall()
             if dec.kind in ("goal", "hold"):

@@ -236,6 +236,25 @@ def test_perception_marks_the_first_frame_after_each_motion_and_replay_reads_the
     assert not recorded_motion(Frame(0.0, None, {"event": None}))
 
 
+def test_a_replan_starts_at_the_tips_wall_point_when_its_axis_meets_the_wall_far_ahead():
+    """From a tip on the wall of a tube (radius 5 mm), the start node is the first wall
+    contact along the route's direction from 1 mm inside: 12.7 mm ahead at 45 deg to the
+    axis, kept; at 5.7 deg it lies 90 mm ahead (beyond REPLAN_MAX_FLIGHT_MM), and along the
+    axis the ray leaves through the cap: then the start is the tip's own wall point."""
+    tube = straight_tube(200.0, 5.0, 4000)
+    tip = np.array([5.0, 0.0, 60.0])
+    steep, shallow, axial = ([-1.0, 0.0, 1.0], [-0.1, 0.0, 1.0], [0.0, 0.0, 1.0])
+    kept = A.replan_start(tube, tip, np.asarray(steep) / np.sqrt(2))
+    assert kept == pytest.approx(A.inside_point(tube, tip))
+    assert np.hypot(*kept[:2]) == pytest.approx(4.0, abs=0.2)  # 1 mm inside the wall
+    for d in (shallow, axial):
+        wall = A.replan_start(tube, tip, np.asarray(d) / np.linalg.norm(d))
+        assert np.hypot(*wall[:2]) == pytest.approx(5.0, abs=0.2)
+        assert np.linalg.norm(wall - tip) < 0.5
+    assert A.replan_start(tube, tip, np.asarray(shallow) / np.linalg.norm(shallow),
+                          max_flight_mm=100.0) == pytest.approx(A.inside_point(tube, tip))
+
+
 def test_a_replan_must_keep_its_route_in_the_view(classic):
     carm = load_carm().centred_on(classic.vertices)
     reg = Registration(np.eye(3), np.zeros(3))

@@ -375,6 +375,38 @@ def test_a_replan_failing_in_a_wrong_branch_pulls_the_tools_out_of_it_and_plans_
     assert sorted(looked) == list(range(1, loop.observer.i + 1))  # the replans' looks too
 
 
+def test_a_step_sent_in_parts_is_watched_and_ends_where_the_tip_leaves_the_route():
+    """A plan step inserting 50 mm goes out as three moves (max_insertion_step_mm 20) and the
+    tip leaves the route beyond 30 mm: the loop looks after each move ("watch", a logged
+    look) and sends nothing after the move that took the tip off the route. With
+    watch_steps off the whole 50 mm went out unseen."""
+    def run(**limits):
+        clock, robot = Clock(), FakeRobot()
+
+        class OffBeyond30(TipFollowsInsertion):
+            def observe(self, after):
+                self.lateral = 20.0 if robot.insertion > 30.0 else 0.0
+                return super().observe(after)
+
+        obs = OffBeyond30(robot, clock)
+        loop = make_loop(robot, obs, clock, plan=straight_plan(n=3, step_mm=50.0),
+                         max_retries=0, **limits)
+        events = []
+        loop.sink = events.append
+        out = loop.run()
+        looked = [e["frame_index"] for e in events if e["type"] in L.LOOK_EVENTS]
+        assert sorted(looked) == list(range(1, obs.i + 1))
+        return out, [m[1].guidewire_insertion_mm for m in robot.moves], events
+
+    out, inserted, events = run()
+    assert out.stop == L.DEVIATION and "beside the route" in out.reason
+    assert inserted == pytest.approx([50 / 3, 100 / 3])
+    assert [w["on_route"] for w in events if w["type"] == "watch"] == [True, False]
+    out, inserted, events = run(watch_steps=False)
+    assert inserted == pytest.approx([50 / 3, 100 / 3, 50.0])
+    assert not [e for e in events if e["type"] == "watch"]
+
+
 def test_every_frame_the_loop_looks_at_is_logged_as_a_look_even_with_the_tip_hidden():
     """A replay of the twin's mechanics solves once per logged look (`LOOK_EVENTS`): a
     frame looked at but not logged (the tip hidden while the tools are pulled back) left
