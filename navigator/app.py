@@ -314,6 +314,30 @@ def replan_start(anatomy, tip_mm: np.ndarray, direction: np.ndarray,
     return inside_point(anatomy, tip_mm, depth_mm=0.0)
 
 
+def replanner(anatomy, cfg: "RunConfig", zero_bend_direction, accept=None):
+    """replan(tip_mm (3,), direction (3,)) -> execution plan dict, or None when no route
+    leaves from there: `make_plan` from `replan_start` within the run's replan budget. The
+    k-th call (k = 0, 1, ...) plans with seeds cfg.seed + 1 + k REPLAN_SEED_STRIDE: from a
+    nearby start the same seeds grow the same route into the same wrong branch."""
+    made = [0]
+
+    def replan(start_mm, direction):
+        seed = cfg.seed + 1 + REPLAN_SEED_STRIDE * made[0]
+        made[0] += 1
+        try:
+            start = replan_start(anatomy, start_mm, direction)
+            p = make_plan(anatomy, cfg.target, seed, start, direction, cfg.replan_iterations,
+                          attempts=REPLAN_ATTEMPTS, more_attempts=0,
+                          budget_s=cfg.replan_budget_s, accept=accept)
+        except InputError:
+            return None
+        if not p.success:
+            return None
+        return execution_plan(p, cfg.rotation, zero_bend_direction, anatomy)
+
+    return replan
+
+
 def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndarray:
     """(N-1,) mm: how far each straight segment between consecutive plan nodes leaves the
     lumen (0: inside; the deepest sample outside the wall otherwise)."""
@@ -339,7 +363,8 @@ def path_excursion_mm(anatomy, points: np.ndarray, samples: int = 24) -> np.ndar
 MAX_EXCURSION_MM = 1.0
 PLAN_ATTEMPTS = 4
 PLAN_MORE_ATTEMPTS = 8  # when none of the first PLAN_ATTEMPTS passes: up to this many more
-REPLAN_ATTEMPTS = 2
+REPLAN_ATTEMPTS = 2  # seeds per replan (within replan_budget_s: the replan budget is 50 ms)
+REPLAN_SEED_STRIDE = 1_000_003  # between the seeds of consecutive replans (`replanner`)
 # A replan's start node is the first wall contact along the route's direction from the tip
 # (the wire flies until it touches the wall), unless that is farther than this: then the
 # tip's own wall point (classic LCCA 97 on the twin: from a tip at the BCA's origin the
@@ -756,19 +781,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         def in_view(p) -> bool:  # the loop must see the tip along the whole new route
             return route_in_view(carm, registration, [n.point for n in p.nodes])
 
-        def replan(start_mm, direction):
-            try:
-                # two seeds at most, within replan_budget_s: the replan budget is 50 ms
-                start = replan_start(anatomy, start_mm, direction)
-                p = make_plan(anatomy, cfg.target, cfg.seed + 1, start,
-                              direction, cfg.replan_iterations, attempts=REPLAN_ATTEMPTS,
-                              more_attempts=0,
-                              budget_s=cfg.replan_budget_s, accept=in_view)
-            except InputError:
-                return None
-            if not p.success:
-                return None
-            return execution_plan(p, cfg.rotation, zero_bend, anatomy)
+        replan = replanner(anatomy, cfg, zero_bend, accept=in_view)
 
         limits = cfg.limits if cfg.closed_loop else replace(OPEN_LOOP,
                                                              max_steps=cfg.limits.max_steps)

@@ -111,7 +111,8 @@ class LoopLimits:
     tip_lost_s: float = 1.5        # tip not seen this long: hold
     no_frame_s: float = 2.0        # no frame this long: hold
     move_timeout_s: float = 30.0
-    max_replans: int = 5
+    max_replans: int = 10          # 5 ended 7 of 324 bench runs (bovine LCCA) before
+                                   # each replan had its own seeds (benchmark notes)
     max_retries: int = 11          # retract-and-rotate attempts at one trouble spot
     max_blind_steps: int = 4       # steps in a row run open loop (tip not observable): hold
     max_looks: int = 2             # turns of the wire to show a tip hidden along the beam

@@ -255,6 +255,27 @@ def test_a_replan_starts_at_the_tips_wall_point_when_its_axis_meets_the_wall_far
                           max_flight_mm=100.0) == pytest.approx(A.inside_point(tube, tip))
 
 
+def test_each_replan_grows_its_own_route_and_a_run_repeats_its_replans(classic):
+    """Two replans from the same tip plan with different seeds (`replanner`): the routes
+    differ; a new run's replanner repeats the first one exactly."""
+    from navigator.loop import node_points
+    from navigator.twin.params import load_twin_params
+
+    cfg = A.RunConfig(anatomy="classic", target="LCCA", seed=3, replan_budget_s=None)
+    plan = A.make_plan(classic, "LCCA", 3, attempts=1, more_attempts=0)
+    pts = node_points(plan)
+    k = len(pts) // 3
+    tip, direction = pts[k], pts[k + 1] - pts[k]
+    bend = load_twin_params("perfect").zero_bend_direction
+    replan = A.replanner(classic, cfg, bend)
+    first, second = replan(tip, direction), replan(tip, direction)
+    again = A.replanner(classic, cfg, bend)(tip, direction)
+    assert first is not None and second is not None and again is not None
+    a, b = node_points(first), node_points(second)
+    assert a.shape != b.shape or not np.allclose(a, b)
+    assert node_points(again) == pytest.approx(a)
+
+
 def test_a_replan_must_keep_its_route_in_the_view(classic):
     carm = load_carm().centred_on(classic.vertices)
     reg = Registration(np.eye(3), np.zeros(3))
