@@ -317,8 +317,8 @@ def replan_start(anatomy, tip_mm: np.ndarray, direction: np.ndarray,
 def replanner(anatomy, cfg: "RunConfig", zero_bend_direction, accept=None):
     """replan(tip_mm (3,), direction (3,)) -> execution plan dict, or None when no route
     leaves from there: `make_plan` from `replan_start` within the run's replan budget. The
-    k-th call (k = 0, 1, ...) plans with seeds cfg.seed + 1 + k REPLAN_SEED_STRIDE: from a
-    nearby start the same seeds grow the same route into the same wrong branch."""
+    k-th call (k = 0, 1, ...) plans with seeds cfg.seed + 1 + k REPLAN_SEED_STRIDE, so
+    replans from nearby tips try other routes; a new run repeats them."""
     made = [0]
 
     def replan(start_mm, direction):
