@@ -128,8 +128,8 @@ def replay_cmd(
 def bench_loop_cmd(
     seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
     first_seed: int = typer.Option(0, "--first-seed", min=0,
-                                   help="The first seed (0-5 tuned, 6-149 used; "
-                                        "held out: 150 on)."),
+                                   help="The first seed (0-5 tuned, 6-155 used; "
+                                        "held out: 156 on)."),
     anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies"),
     targets: str = typer.Option("lcca,rcca", "--targets"),
     jobs: int = typer.Option(2, "--jobs"),
