@@ -6,6 +6,7 @@ call): anatomy -> C-arm -> plan -> robot + frame source (or the digital twin) ->
 from __future__ import annotations
 
 import gc
+import itertools
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -283,15 +284,21 @@ def wrong_branch_checker(anatomy, target: str):
     return nearest_face_in(anatomy, target, "avoid")
 
 
-def inside_point(anatomy, p: np.ndarray, depth_mm: float = 1.0) -> np.ndarray:
-    """The point `depth_mm` inside the lumen from the wall point nearest p (a back-projected
-    tip with registration error may lie just outside the wall)."""
+def _wall_point(anatomy, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((3,) mm, (3,) unit): the wall point nearest p and its face's outward normal."""
     from navigator.geometry import closest_points
     from navigator.planning.planner import context
 
     S = context(anatomy).S
     q, face, _d = closest_points(S, np.asarray(p, float)[None])
-    return q[0] - depth_mm * S.normals[int(face[0])]
+    return q[0], S.normals[int(face[0])]
+
+
+def inside_point(anatomy, p: np.ndarray, depth_mm: float = 1.0) -> np.ndarray:
+    """The point `depth_mm` inside the lumen from the wall point nearest p (a back-projected
+    tip with registration error may lie just outside the wall)."""
+    q, normal = _wall_point(anatomy, p)
+    return q - depth_mm * normal
 
 
 def replan_start(anatomy, tip_mm: np.ndarray, direction: np.ndarray,
@@ -304,14 +311,15 @@ def replan_start(anatomy, tip_mm: np.ndarray, direction: np.ndarray,
     from navigator.planning.start import start_node
 
     limit = REPLAN_MAX_FLIGHT_MM if max_flight_mm is None else max_flight_mm
-    p = inside_point(anatomy, tip_mm)
+    wall, normal = _wall_point(anatomy, tip_mm)
+    p = wall - normal  # `inside_point`: 1 mm inside
     try:
         q, _f, _n = start_node(context(anatomy).S, p, direction)
     except InputError:  # the axis leaves through an open end: the wall point, as below
         q = None
     if q is not None and float(np.linalg.norm(q - p)) <= limit:
         return p
-    return inside_point(anatomy, tip_mm, depth_mm=0.0)
+    return wall
 
 
 def replanner(anatomy, cfg: "RunConfig", zero_bend_direction, accept=None):
@@ -319,11 +327,10 @@ def replanner(anatomy, cfg: "RunConfig", zero_bend_direction, accept=None):
     leaves from there: `make_plan` from `replan_start` within the run's replan budget. The
     k-th call (k = 0, 1, ...) plans with seeds cfg.seed + 1 + k REPLAN_SEED_STRIDE, so
     replans from nearby tips try other routes; a new run repeats them."""
-    made = [0]
+    seeds = itertools.count(cfg.seed + 1, REPLAN_SEED_STRIDE)
 
     def replan(start_mm, direction):
-        seed = cfg.seed + 1 + REPLAN_SEED_STRIDE * made[0]
-        made[0] += 1
+        seed = next(seeds)
         try:
             start = replan_start(anatomy, start_mm, direction)
             p = make_plan(anatomy, cfg.target, seed, start, direction, cfg.replan_iterations,
