@@ -69,9 +69,9 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     depth = wrong_branch_depths_mm(anatomy, target, _true_tips(rec))
     row["wrong_branch_depth_mm_max"] = round(float(depth.max()), 1) if depth.size else None
     row["wrong_branch_frames_over_10mm"] = int((depth > WRONG_BRANCH_DEEP_MM).sum())
-    row["tracking_error_mm_max"] = an["tracking_error_mm"].get("max")
-    row["tracking_error_mm_mean"] = an["tracking_error_mm"].get("mean")
-    row["tracking_error_mm_median"] = an["tracking_error_mm"].get("median")
+    for key in ("tracking_error_mm", "tracking_error_nearest_mm"):
+        for stat in ("max", "mean", "median"):
+            row[f"{key}_{stat}"] = an[key].get(stat)
     return row
 
 
@@ -140,6 +140,11 @@ def _agg(rows: list[dict]) -> dict:
             "tracking_error_mm_max": stat("tracking_error_mm_max", max),
             "tracking_error_mm_mean": stat("tracking_error_mm_mean", np.mean),
             "tracking_error_mm_median_of_runs": stat("tracking_error_mm_median", np.median),
+            # each node against the frame of its plan that came nearest (analysis docstring)
+            "tracking_error_nearest_mm_max": stat("tracking_error_nearest_mm_max", max),
+            "tracking_error_nearest_mm_mean": stat("tracking_error_nearest_mm_mean", np.mean),
+            "tracking_error_nearest_mm_median_of_runs": stat("tracking_error_nearest_mm_median",
+                                                             np.median),
             "true_tip_error_mm_max": stat("true_tip_error_mm_max", max),
             "corrections_mean": stat("corrections", np.mean),
             "replans_mean": stat("replans", np.mean),

@@ -96,6 +96,8 @@ def demo_cmd(
     typer.echo(f"analysis:   {analysis.json_path}  figure: {analysis.figure_path}")
     typer.echo("tracking error, paper's metric (mm at the isocentre; paper max 0.64): "
                f"{json.dumps(pooled['tracking_error_mm'])}")
+    typer.echo("  each node against the frame that came nearest (a lower bound): "
+               f"{json.dumps(pooled['tracking_error_nearest_mm'])}")
     typer.echo(f"true 3D error vs the twin's wire (mm): {json.dumps(pooled['true_error_3d_mm'])}")
     typer.echo(f"wall time {time.monotonic() - t0:.1f} s")
     if not res.outcome.success:
@@ -128,8 +130,8 @@ def replay_cmd(
 def bench_loop_cmd(
     seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
     first_seed: int = typer.Option(0, "--first-seed", min=0,
-                                   help="The first seed (0-5 tuned, 6-155 used; "
-                                        "held out: 156 on)."),
+                                   help="The first seed (0-5 tuned, 6-161 used; "
+                                        "held out: 162 on)."),
     anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies"),
     targets: str = typer.Option("lcca,rcca", "--targets"),
     jobs: int = typer.Option(2, "--jobs"),

@@ -104,12 +104,47 @@ def test_reported_error_equals_the_known_offset_of_the_observed_wire(tmp_path):
     assert s["median"] == pytest.approx(np.median(offsets[1:]))
 
 
+def test_nearest_error_takes_each_node_at_the_frame_of_its_plan_that_came_nearest(tmp_path):
+    # frame j's wire covers nodes 1..j at offsets[j]: a later, closer pass counts, and so
+    # does nothing of another plan (plan 1's frame runs through every node exactly)
+    nodes = _nodes(6)
+    offsets = [0.0, 0.1, 0.25, 0.4, 0.64, 0.3]
+    rec_dir = tmp_path / "r"
+    _write(rec_dir, nodes, offsets)
+    px = _project(np.array([n["point"] for n in nodes]))
+    with open(rec_dir / "events.jsonl", "a") as fh:
+        fh.write(json.dumps({"kind": "plan", "plan_id": 1, "plan": {"nodes": nodes[4:]}}) + "\n")
+        fh.write(json.dumps({"kind": "frame", "index": 10, "plan_id": 1, "node_index": 1,
+                             "detection": {"found": True, "tip_px": px[-1].tolist(),
+                                           "centerline_px": px.tolist()}}) + "\n")
+    a = analyze_recording(Recording.open(rec_dir))
+    first = [n for n in a.nodes if n.plan_id == 0]
+    np.testing.assert_allclose([n.error_mm for n in first], offsets[1:], atol=1e-9)
+    np.testing.assert_allclose([n.nearest_error_mm for n in first], [0.1, 0.25, 0.3, 0.3, 0.3],
+                               atol=1e-9)
+    s = a.summary()["tracking_error_nearest_mm"]
+    assert s["max"] == pytest.approx(0.3) and s["n"] == 6  # plan 1's node 1 scores 0
+    assert pooled_summary([a])["tracking_error_nearest_mm"]["n"] == 6
+
+
+def test_a_node_whose_own_frame_missed_the_wire_has_no_nearest_error_either(tmp_path):
+    rec_dir = tmp_path / "r"
+    _write(rec_dir, _nodes(4), [0.0, 0.1, 0.2, 0.3])
+    with open(rec_dir / "events.jsonl", "a") as fh:  # node 2 left with the wire unseen
+        fh.write(json.dumps({"kind": "frame", "index": 20, "plan_id": 0, "node_index": 2,
+                             "detection": {"found": False}}) + "\n")
+    a = analyze_recording(Recording.open(rec_dir))
+    assert [n.error_mm is None for n in a.nodes] == [False, True, False]
+    np.testing.assert_allclose(a.errors("nearest_error_mm"), [0.1, np.nan, 0.3], atol=1e-9)
+
+
 def test_nearest_mode_without_node_index_finds_the_frame_closest_to_each_node(tmp_path):
     nodes = _nodes(5)
     offsets = [0.0, 0.2, 0.2, 0.2, 0.2]
     a = analyze_recording(_write(tmp_path / "r", nodes, offsets, step_mode=False))
     assert a.mode == "nearest"
     np.testing.assert_allclose(a.errors(), 0.2, atol=1e-9)
+    np.testing.assert_allclose(a.errors("nearest_error_mm"), a.errors(), atol=0)
 
 
 def test_registration_is_applied_before_projection(tmp_path):

@@ -137,6 +137,9 @@ def test_bench_loop_smoke_runs_one_closed_run_and_reports_stage_latency(tmp_path
     agg = _agg([row])
     assert agg["runs"] == 1 and agg["segment_ms_median"] is not None
     assert agg["commands_over_latency_budget"] == row["latency_over_budget"]
+    # each node's nearest frame is at most as far as the frame the loop left it at
+    assert 0 <= row["tracking_error_nearest_mm_max"] <= row["tracking_error_mm_max"]
+    assert agg["tracking_error_nearest_mm_max"] == round(row["tracking_error_nearest_mm_max"], 3)
     # 6 commands in, the true tip is still in the aorta, short of the arch's branches (the
     # LSA leaves it 100 mm from the root): so the failure reads
     vessel, depth = row["ended_in"].split()[:2]

@@ -66,22 +66,24 @@ def print_table(summary: dict) -> None:
 
     t = Table(title="Tracking error (mm at isocentre; paper max 0.64 mm)")
     for col in ("recording", "anatomy", "target", "mode", "nodes", "median", "p95", "max",
-                "mean", "true 3D max", "true 3D mean", "tip est. 3D mean"):
+                "mean", "nearest median", "nearest max", "true 3D max", "true 3D mean",
+                "tip est. 3D mean"):
         t.add_column(col, justify="left" if col in ("recording", "anatomy", "target", "mode")
                      else "right")
 
     def row(name: str, anat: str, target: str, mode: str, s: dict) -> None:
         te, tr, es = s["tracking_error_mm"], s["true_error_3d_mm"], s["tip_estimate_3d_mm"]
+        ne = s["tracking_error_nearest_mm"]
         t.add_row(name, anat, target, mode, str(te["n"]), _fmt(te["median"]), _fmt(te["p95"]),
-                  _fmt(te["max"]), _fmt(te["mean"]), _fmt(tr["max"]), _fmt(tr["mean"]),
-                  _fmt(es["mean"]))
+                  _fmt(te["max"]), _fmt(te["mean"]), _fmt(ne["median"]), _fmt(ne["max"]),
+                  _fmt(tr["max"]), _fmt(tr["mean"]), _fmt(es["mean"]))
 
     for r in summary["recordings"]:
         row(r["name"], r["anatomy"], r["target"], r["mode"], r)
     if len(summary["recordings"]) > 1:
         row("pooled", "", "", "", summary["pooled"])
     width = Console().width
-    Console(width=max(width, 120)).print(t)  # never truncate the numbers
+    Console(width=max(width, 170)).print(t)  # never truncate the numbers
 
 
 def analyze(

@@ -13,6 +13,10 @@ projected target node and the actual physical guidewire position", made precise)
   tip. The error is the distance from p_i to the nearest point of that polyline (segments
   included), times mm per px at the isocentre: a wire that went through the node and on
   scores its cross-track distance; a wire that stopped short scores the distance to its tip.
+- Also per node: `nearest_error_mm`, the same distance to the wire of whichever frame of the
+  same plan came nearest p_i: the paper's definition read at its most lenient (a wire that
+  passed the node at any time scores how close it came), a lower bound of `error_mm` for
+  the nodes that have one (the same in "nearest" mode).
 - Also per node: `tip_error_mm` (p_i to the observed tip only), and with the twin's ground
   truth `true_error_3d_mm` (3D node to the true guidewire polyline, mm) and
   `true_error_2d_mm` (p_i to the true projected centerline). Per frame with truth:
@@ -77,17 +81,30 @@ def wire_points(centerline_px: Any, tip_px: Any = None) -> tuple | None:
     return None if cl is None and tip is None else (cl, tip)
 
 
-def _wire_distance(node: np.ndarray, wire: Any) -> float:
-    """px distance from a node (2,) to a wire: a polyline (M,2) or (centerline, tip)."""
+def _wire_distances(nodes: np.ndarray, wire: Any) -> np.ndarray:
+    """(N,) px distance from nodes (N,2) to a wire: a polyline (M,2) or (centerline, tip)."""
+    nodes = np.atleast_2d(np.asarray(nodes, dtype=np.float64))
     if wire is None:
-        return np.nan
+        return np.full(len(nodes), np.nan)
+    d = np.full(len(nodes), np.inf)
     cl, tip = wire if isinstance(wire, tuple) else (wire, None)
-    d = np.inf
     if cl is not None and len(cl):
-        d = float(point_polyline_distance(node, cl)[0])
+        d = point_polyline_distance(nodes, cl)
     if tip is not None:
-        d = min(d, float(np.linalg.norm(np.asarray(node, dtype=np.float64) - tip)))
-    return d if np.isfinite(d) else np.nan
+        d = np.minimum(d, np.linalg.norm(nodes - tip, axis=1))
+    return np.where(np.isfinite(d), d, np.nan)
+
+
+def _wire_distance(node: np.ndarray, wire: Any) -> float:
+    """px distance from a node (2,) to a wire (`_wire_distances`)."""
+    return float(_wire_distances(node, wire)[0])
+
+
+def nearest_over_frames(nodes_px: np.ndarray, wires: Sequence[Any]) -> np.ndarray:
+    """(N,) px: each node's (N,2) distance to the nearest of `wires` (NaN: none seen)."""
+    nodes = np.atleast_2d(np.asarray(nodes_px, dtype=np.float64))
+    d = [_wire_distances(nodes, w) for w in wires if w is not None]
+    return np.fmin.reduce(np.asarray(d), axis=0) if d else np.full(len(nodes), np.nan)
 
 
 def node_tracking_errors(nodes_px: np.ndarray, wire_px_per_frame: Sequence[np.ndarray | None],
@@ -135,6 +152,7 @@ class NodeError:
     tip_error_mm: float | None = None
     true_error_3d_mm: float | None = None
     true_error_2d_mm: float | None = None
+    nearest_error_mm: float | None = None
 
 
 @dataclass
@@ -162,6 +180,7 @@ class RecordingAnalysis:
             "mode": self.mode, "mm_per_px": self.mm_per_px, "n_frames": self.n_frames,
             "n_frames_wire_seen": self.n_frames_seen,
             "tracking_error_mm": error_stats(self.errors()),
+            "tracking_error_nearest_mm": error_stats(self.errors("nearest_error_mm")),
             "tip_error_mm": error_stats(self.errors("tip_error_mm")),
             "true_error_3d_mm": error_stats(self.errors("true_error_3d_mm")),
             "true_error_2d_mm": error_stats(self.errors("true_error_2d_mm")),
@@ -332,12 +351,14 @@ def analyze_recording(rec: Any, projector: Projector | None = None,
         keep = [i for i in range(len(pts)) if i > 0 and prims[i] != "start"]
         if step_mode:
             last: dict[int, int] = {}
-            for k in frame_ids:
-                s = samples[k]
-                if s.node_index is not None and (s.plan_id if s.plan_id is not None else base_pid) == pid:
-                    last[s.node_index] = k
+            mine = [k for k in frame_ids
+                    if (samples[k].plan_id if samples[k].plan_id is not None else base_pid) == pid]
+            for k in mine:
+                if samples[k].node_index is not None:
+                    last[samples[k].node_index] = k
             keep = [i for i in keep if i in last]
             frames = [last[i] for i in keep]
+            near = nearest_over_frames(px[keep], [samples[k].wire for k in mine]) * mm_per_px
         else:
             if pid != base_pid:
                 continue
@@ -347,11 +368,13 @@ def analyze_recording(rec: Any, projector: Projector | None = None,
                      if samples[k].wire is not None]
                 d = [x for x in d if np.isfinite(x[0])]
                 frames.append(min(d)[1] if d else -1)
-        for i, f in zip(keep, frames):
+        for j, (i, f) in enumerate(zip(keep, frames)):
             s = samples.get(f) if f >= 0 else None
             err = _wire_distance(px[i], s.wire if s else None) * mm_per_px
             ne = NodeError(pid, i, prims[i], f if f >= 0 else None, px[i].tolist(),
                            None if not np.isfinite(err) else float(err))
+            nearest = near[j] if step_mode and np.isfinite(err) else err  # the same nodes
+            ne.nearest_error_mm = float(nearest) if np.isfinite(nearest) else None
             if s is None:
                 nodes_out.append(ne)
                 continue
@@ -397,6 +420,7 @@ def pooled_summary(analyses: Sequence[RecordingAnalysis]) -> dict:
     return {
         "recordings": len(analyses),
         "tracking_error_mm": error_stats(cat("error_mm")),
+        "tracking_error_nearest_mm": error_stats(cat("nearest_error_mm")),
         "tip_error_mm": error_stats(cat("tip_error_mm")),
         "true_error_3d_mm": error_stats(cat("true_error_3d_mm")),
         "true_error_2d_mm": error_stats(cat("true_error_2d_mm")),
