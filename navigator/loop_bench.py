@@ -43,7 +43,7 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     from navigator.loop import LoopLimits
 
     closed, rotation, align = MODES[mode]
-    rec = Path(out) / f"{anatomy}-{target}-s{seed}-{mode}"
+    rec = Path(out) / run_dir_name(anatomy, target, seed, mode)
     limits = LoopLimits() if align else LoopLimits(align_mm=math.inf)
     limits = limits if max_steps is None else replace(limits, max_steps=max_steps)
     cfg = RunConfig(anatomy=anatomy, target=target, seed=seed, record=rec, closed_loop=closed,
@@ -73,6 +73,12 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
         for stat in ("max", "mean", "median"):
             row[f"{key}_{stat}"] = an[key].get(stat)
     return row
+
+
+def run_dir_name(anatomy: str, target: str, seed: int, mode: str) -> str:
+    """The run's recording directory under --out: a mesh path by its file's stem (joined as
+    it is, an absolute path would put the recording beside the mesh)."""
+    return f"{Path(anatomy).stem}-{target}-s{seed}-{mode}"
 
 
 def ended_in(anatomy: str, tip_mm) -> str | None:

@@ -171,6 +171,19 @@ def test_the_bench_counts_how_deep_and_how_long_the_wire_went_into_wrong_branche
     assert agg["runs_over_20mm_into_a_wrong_branch"] == 1
 
 
+def test_bench_loop_keeps_a_mesh_runs_recording_under_its_out_directory(tmp_path):
+    from navigator.anatomy.io import save
+    from navigator.anatomy.phantoms import build_phantom
+    from navigator.loop_bench import one_run
+
+    mesh = save(build_phantom("classic"), tmp_path / "meshes" / "arch.stl")[0]
+    out = tmp_path / "out"
+    row = one_run(str(mesh), "rcca", 0, "closed", str(out), max_steps=2)
+    assert "error" not in row and row["commands"] >= 1
+    assert (out / "arch-rcca-s0-closed" / "session.json").is_file()
+    assert sorted(p.name for p in mesh.parent.iterdir()) == ["arch.mrk.json", "arch.stl"]
+
+
 def test_bench_loop_command_runs_the_seeds_asked_for_in_both_modes():
     import json
 

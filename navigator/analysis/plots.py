@@ -42,6 +42,9 @@ def plot_tracking_error(analyses: Sequence[RecordingAnalysis], path: str | Path)
             sel = [j for j, n in enumerate(a.nodes) if n.primitive == prim]
             if sel:
                 ax1.plot(x[sel], e[sel], mk, color=line.get_color(), ms=5, ls="none")
+        near = a.errors("nearest_error_mm")
+        if a.mode == "step" and np.isfinite(near).any():
+            ax1.plot(x, near, "--", color=line.get_color(), lw=0.8)
         t = a.errors("true_error_3d_mm")
         if np.isfinite(t).any():
             ax1.plot(x, t, ":", color=line.get_color(), lw=1)
@@ -50,7 +53,8 @@ def plot_tracking_error(analyses: Sequence[RecordingAnalysis], path: str | Path)
     ax1.axhline(PAPER_MAX_ERROR_MM, color="k", ls="--", lw=1, label="paper max 0.64 mm")
     ax1.set_xlabel("plan node (in order reached)")
     ax1.set_ylabel("tracking error [mm at isocentre]")
-    ax1.set_title("Tracking error per plan node (markers: primitive; dotted: true 3D)")
+    ax1.set_title("Tracking error per plan node (markers: primitive; dashed: nearest frame; "
+                  "dotted: true 3D)", fontsize=10)
     ax1.legend(fontsize=7, loc="upper left", ncol=2)
     ax1.set_ylim(0, max(ax1.get_ylim()[1], 1.3 * PAPER_MAX_ERROR_MM))
     data = [a.errors()[np.isfinite(a.errors())] for a in analyses]
