@@ -132,7 +132,9 @@ def bench_loop_cmd(
     first_seed: int = typer.Option(0, "--first-seed", min=0,
                                    help="The first seed (0-5 tuned, 6-161 used; "
                                         "held out: 162 on)."),
-    anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies"),
+    anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies",
+                                  help="Comma-separated phantoms or mesh paths (a mesh "
+                                       "takes MESH.mrk.json beside it)."),
     targets: str = typer.Option("lcca,rcca", "--targets"),
     jobs: int = typer.Option(2, "--jobs"),
     out: Optional[Path] = typer.Option(None, "--out", help="Keep the recordings here."),
