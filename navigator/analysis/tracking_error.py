@@ -115,18 +115,14 @@ def node_tracking_errors(nodes_px: np.ndarray, wire_px_per_frame: Sequence[np.nd
     included), or a (centerline, tip) pair from `wire_points`; None: not seen.
     `node_frames[i]`: the frame of node i (-1: none -> NaN); None: nearest frame per node.
     """
+    if node_frames is None:
+        return nearest_over_frames(nodes_px, wire_px_per_frame) * mm_per_px
     nodes = np.atleast_2d(np.asarray(nodes_px, dtype=np.float64))
     out = np.full(len(nodes), np.nan)
     for i, p in enumerate(nodes):
-        if node_frames is not None:
-            f = int(node_frames[i])
-            if 0 <= f < len(wire_px_per_frame):
-                out[i] = _wire_distance(p, wire_px_per_frame[f])
-        else:
-            d = [_wire_distance(p, w) for w in wire_px_per_frame if w is not None]
-            d = [x for x in d if np.isfinite(x)]
-            if d:
-                out[i] = min(d)
+        f = int(node_frames[i])
+        if 0 <= f < len(wire_px_per_frame):
+            out[i] = _wire_distance(p, wire_px_per_frame[f])
     return out * mm_per_px
 
 
