@@ -34,8 +34,9 @@ leads where the tip is not); when no route leaves from there either, the roll se
 over from a turned base, up to max_replans. From the fifth retry on, the following
 catheter comes CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the
 wire fed (stall_mm) is retried the same way, its useless insertion taken back, except within
-park_within_mm of the route's end: there the following catheter stays where it is and the
-wire alone goes on (park; both pushed together buckle in the arch), and goes on again at a
+park_within_mm of the route's end: there the following catheter is taken back to where it
+was sent when the tip was last on schedule and stays there, the wire held, and the wire
+alone goes on (park; both pushed together bow into the arch), and goes on again at a
 further stall there (a retry's pull-back lets the buckled wire spring the tip back out of
 the target vessel), the catheter first brought up park_catch_up_mm over the held wire
 while its tip is seen in the route's last vessel (the wire pushed alone drags it back
@@ -153,12 +154,18 @@ class LoopLimits:
                                    # the robot's travel starts there and it refuses below)
     park_within_mm: float = 40.0   # a tip that stalls this close to the route's end (along
                                    # the projected route): the following catheter stays
-                                   # where it is and the wire alone goes on (the two pushed
-                                   # together buckle in the arch)
+                                   # (taken back, park_take_back) and the wire alone goes on
+                                   # (the two pushed together buckle in the arch; 100 mm lost
+                                   # classic LCCA 96, 97 and 103)
     park_catch_up_mm: float = 20.0  # at a further stall, parked, with the catheter's tip
                                     # seen catch_up_depth_mm into the route's last vessel:
                                     # it first catches up this far over the wire (`_park`)
     catch_up_depth_mm: float = 10.0  # (pushed from the aorta, it loops there)
+    park_take_back: bool = True    # parking, the catheter goes back to where it was sent when
+                                   # the tip was last on schedule, the wire held: what it was
+                                   # fed since only bowed it into the arch with the wire
+                                   # (classic LCCA 6, 138, 139 and 159 gained; classic LCCA
+                                   # 116 and vertebral LCCA 114 lost, README)
     max_catch_ups: int = 1         # catch-ups per run: each pulls the wire's tip back
                                    # 5-10 mm on the twin
     wrong_branch_mm: float = 1.0   # a back-projected tip in a wrong branch (an avoid region)
@@ -230,6 +237,7 @@ class LoopState:
     step_corrections: int = 0      # corrections at the current step
     feed_mm: float = 0.0           # guidewire insertion sent since the stall window opened
     window_arc_mm: float = float("nan")  # the tip's place along the route then (nan: closed)
+    window_catheter_mm: float = float("nan")  # the catheter's insertion sent then (mm)
     looks: int = 0                 # wire turns since the tip was last seen
     blind_steps: int = 0           # steps in a row where the tip could not be observed
     lost_at_edge: int = 0          # 1: the tip was last seen near the image border
@@ -259,7 +267,8 @@ def _floats(v) -> list[float] | None:
 
 
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
-LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up", "watch")
+LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up", "take_back",
+               "watch")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
@@ -1042,24 +1051,40 @@ class NavigationLoop:
             lag = dec.lag_mm if np.isfinite(dec.lag_mm) else dec.shortfall_mm  # as decided
             st.window_arc_mm = tip_arc_mm(self.contacts_px, k, lag, self.mm_per_px)
             st.feed_mm = 0.0
+            st.window_catheter_mm = float(st.last_axes["catheter_insertion_mm"])
 
     def _park(self, obs: Observation, sent: dict) -> bool:
-        """Park the following catheter at its insertion in `sent` (the axes of the step that
+        """Park the following catheter (`_take_back_slack`: where it was sent when the tip was
+        last on schedule, at most its insertion in `sent`, the axes of the step that
         stalled). Parked already, with its tip seen in `obs` catch_up_depth_mm into the
         route's last vessel, it first catches up park_catch_up_mm over the held wire
-        (`_catch_up`); True when it did. On the twin a catheter pushed from the aorta loops
+        (`_catch_up`); True when it moved either way. On the twin a catheter pushed from the aorta loops
         there and pulls the wire back (classic LCCA 2 and 4: the tip from 94 to 78 mm into
         the LCCA, and out of the view)."""
         st = self.state
         moved, depth = False, self._catheter_depth_mm(obs)
         if not np.isfinite(st.catheter_parked_mm):
-            st.catheter_parked_mm = sent["catheter_insertion_mm"]
+            moved = self._take_back_slack(sent)
         elif (depth >= self.limits.catch_up_depth_mm
               and st.catch_ups < self.limits.max_catch_ups):
             moved = self._catch_up(self.limits.park_catch_up_mm)
         self._emit("park", catheter_insertion_mm=st.catheter_parked_mm,
                    catheter_depth_mm=depth if np.isfinite(depth) else None)
         return moved
+
+    def _take_back_slack(self, sent: dict) -> bool:
+        """Park the catheter where it was sent when the stall window opened, the wire held
+        at `sent`: the catheter fed since only bowed into the arch with the wire. True when
+        it moved back (sent as a move of its own, and looked at: "take_back")."""
+        st = self.state
+        cath = float(sent["catheter_insertion_mm"])
+        if self.limits.park_take_back and np.isfinite(st.window_catheter_mm):
+            cath = max(min(cath, st.window_catheter_mm), self.limits.min_insertion_mm)
+        st.catheter_parked_mm = cath
+        if cath >= float(sent["catheter_insertion_mm"]) - 0.5:
+            return False
+        self._move_parked_catheter("take_back")
+        return True
 
     def _catheter_depth_mm(self, obs: Observation) -> float:
         """mm along the projected route (lumen centres) from the first node of its last
@@ -1087,12 +1112,19 @@ class NavigationLoop:
             return False
         st.catheter_parked_mm = cath
         st.catch_ups += 1
-        self._command(dict(here, catheter_insertion_mm=cath),
-                      f"plan{st.replans}-catch-up-c{st.commands}", None)
-        seen = self.observer.observe(after=self.clock())
-        self._emit("catch_up", frame_index=seen.frame_index, catheter_insertion_mm=cath,
-                   tip_px=_floats(seen.tip_px if seen.found else None))
+        self._move_parked_catheter("catch_up")
         return True
+
+    def _move_parked_catheter(self, event: str) -> None:
+        """Send the catheter to catheter_parked_mm, the wire held where it was last sent, as
+        a move of its own, and look: logged as `event` (a LOOK_EVENTS entry)."""
+        st = self.state
+        cath = st.catheter_parked_mm
+        self._command(dict(st.last_axes, catheter_insertion_mm=cath),
+                      f"plan{st.replans}-{event.replace('_', '-')}-c{st.commands}", None)
+        seen = self.observer.observe(after=self.clock())
+        self._emit(event, frame_index=seen.frame_index, catheter_insertion_mm=cath,
+                   tip_px=_floats(seen.tip_px if seen.found else None))
 
     def _look(self, axes: dict) -> None:
         """The tip is hidden (a hook pointing along the beam looks like the catheter's end):

@@ -253,12 +253,22 @@ class WallRayCaster:
         return t[order], loc[order]
 
 
+MAX_DEPTH_JUMP_MM = 40.0  # a crossing this much deeper or shallower along the ray than the
+                         # prediction is another vessel's: the ray missed the tip's (its
+                         # image on the wall, the registration 1-2 mm off; stEVE RCCA 0 on
+                         # the twin: a tip 24 mm before the RCCA's goal read in the LCCA,
+                         # 68 mm away, for an unchanged pixel). A tip moves at most one
+                         # step (<= 20 mm) plus a lumen (25 mm) between frames.
+
+
 def back_project(tip_px: np.ndarray, carm: CArm, registration: Registration, anatomy: Anatomy | None = None,
                  prediction_mm: np.ndarray | None = None, prediction_cov: np.ndarray | None = None,
-                 caster: WallRayCaster | None = None) -> np.ndarray:
+                 caster: WallRayCaster | None = None,
+                 max_depth_jump_mm: float = MAX_DEPTH_JUMP_MM) -> np.ndarray:
     """(3,) anatomy mm of the tip seen at `tip_px`: the wall crossing along the pixel's ray
     closest to the prediction (Mahalanobis if prediction_cov (3,3) given), else the first
-    crossing from the source. No crossing: the ray point nearest the prediction, or nan."""
+    crossing from the source. No crossing, or none within max_depth_jump_mm of the
+    prediction's depth along the ray: the ray point nearest the prediction (nan: none)."""
     if caster is None:
         if anatomy is None:
             raise ValueError("back_project needs the anatomy or a WallRayCaster")
@@ -271,12 +281,13 @@ def back_project(tip_px: np.ndarray, carm: CArm, registration: Registration, ana
     pred = None if prediction_mm is None else np.asarray(prediction_mm, dtype=np.float64)
     if pred is not None and not np.all(np.isfinite(pred)):
         pred = None
-    if len(pts) == 0:
-        if pred is None:
-            return np.full(3, np.nan)
-        return o + max(float((pred - o) @ d), 0.0) * d
     if pred is None:
-        return pts[0]
+        return pts[0] if len(pts) else np.full(3, np.nan)
+    t_pred = max(float((pred - o) @ d), 0.0)
+    near = np.abs(t - t_pred) <= max_depth_jump_mm
+    if not near.any():
+        return o + t_pred * d
+    pts = pts[near]
     diff = pts - pred
     if prediction_cov is not None and np.all(np.isfinite(prediction_cov)):
         cost = np.einsum("ij,ij->i", diff, np.linalg.solve(np.asarray(prediction_cov), diff.T).T)

@@ -186,18 +186,24 @@ def test_bench_loop_keeps_a_mesh_runs_recording_under_its_out_directory(tmp_path
 
 def test_the_closed_loop_starts_on_the_real_stEVE_mesh_from_its_centerlines(tmp_path):
     """The external mesh (inward normals, no flat caps, landmarks from its Slicer
-    centerlines) plans, registers and moves the robot like a phantom (README: on an
-    anatomy we did not make)."""
+    centerlines, put in LPS) plans, registers and moves the robot like a phantom (README:
+    on an anatomy we did not make)."""
     import shutil
     from pathlib import Path
 
+    from navigator.anatomy import load, save
+    from navigator.anatomy.orient import lps_rotation, oriented
     from navigator.anatomy.slicer import landmarks_from_centerlines, write_markups
     from navigator.loop_bench import one_run
 
     data = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stEVE_bench-dualdevicenav"
+    raw = tmp_path / "raw" / "steve.obj"
+    raw.parent.mkdir()
+    shutil.copy(data / "vessel_architecture_collision.obj", raw)
+    write_markups(landmarks_from_centerlines(data / "Centrelines_comb"), raw.with_suffix(".mrk.json"))
+    anatomy = load(str(raw))
     mesh = tmp_path / "steve.obj"
-    shutil.copy(data / "vessel_architecture_collision.obj", mesh)
-    write_markups(landmarks_from_centerlines(data / "Centrelines_comb"), tmp_path / "steve.mrk.json")
+    save(oriented(anatomy, lps_rotation(anatomy)), mesh)
     row = one_run(str(mesh), "lcca", 0, "closed", str(tmp_path / "out"), max_steps=8)
     assert "error" not in row, row.get("error")
     # moved and stopped for a reason of the loop's own (this machine: the 8 commands used)

@@ -39,24 +39,45 @@ class BucklingRobot(FakeRobot):
         self.insertion = self.tip  # what TipFollowsInsertion shows
 
 
-def buckling_loop(park_within_mm):
+def buckling_loop(park_within_mm, **limits):
     clock, robot = Clock(), BucklingRobot(stuck_mm=30.0)
     loop = L.NavigationLoop(
         robot, TipFollowsInsertion(robot, clock), following_plan(), project, MM_PER_PX,
         at_goal=lambda tip_mm, tip_px: tip_mm is not None and tip_mm[2] >= 37.5,
-        limits=L.LoopLimits(stall_mm=6.0, park_within_mm=park_within_mm, max_steps=120),
-        clock=clock)
+        limits=L.LoopLimits(stall_mm=6.0, park_within_mm=park_within_mm, max_steps=120,
+                            **limits), clock=clock)
     return loop, robot
 
 
 def test_a_tip_stalling_near_the_route_end_goes_on_with_the_wire_alone():
+    """Parking, the catheter is first taken back, the wire held, to where it was sent when
+    the tip was last on schedule: what it was fed since only bowed it into the arch (on the
+    twin, classic LCCA 6, 138, 139 and 159 reach the goal so instead of stalling parked)."""
     loop, robot = buckling_loop(park_within_mm=40.0)
+    events = []
+    loop.sink = lambda e: events.append(e)
     out = loop.run()
     kinds = [d["kind"] for d in out.decisions]
     assert out.stop == L.GOAL and kinds.count("park") == 1 and "retry" not in kinds
     parked = loop.state.catheter_parked_mm
     assert 15.0 < parked < 30.0
-    assert robot.catheter_moves[-1] == pytest.approx(parked)
+    moves = [m[1] for m in robot.moves]
+    back = [i for i, (mid, _m) in enumerate(robot.moves) if "take-back" in mid]
+    assert len(back) == 1 and sum(e["type"] == "take_back" for e in events) == 1
+    i = back[0]
+    assert moves[i].guidewire_insertion_mm == pytest.approx(moves[i - 1].guidewire_insertion_mm)
+    assert moves[i].catheter_insertion_mm == pytest.approx(parked)
+    assert moves[i - 1].catheter_insertion_mm > parked + 5.0  # fed while the tip stalled
+    assert parked in [m.catheter_insertion_mm for m in moves[:i - 1]]  # where it was then
+    assert all(m.catheter_insertion_mm == pytest.approx(parked) for m in moves[i:])
+
+
+def test_without_take_back_the_catheter_parks_where_the_stall_left_it():
+    loop, robot = buckling_loop(park_within_mm=40.0, park_take_back=False)
+    out = loop.run()
+    assert out.stop == L.GOAL
+    assert not any("take-back" in mid for mid, _m in robot.moves)
+    parked = loop.state.catheter_parked_mm
     assert max(robot.catheter_moves) == pytest.approx(parked)  # it never moved on
 
 
@@ -191,7 +212,8 @@ def test_parked_a_further_stall_first_brings_the_catheter_up_over_the_held_wire(
     moves = [m[1] for m in robot.moves]
     n_up = sum(u > 1e-9 for u in ups)  # a park with the wire too near the catheter: none
     assert len(catch) == n_up == out.catch_ups == sum(k == "catch_up" for k, _d in events)
-    assert n_up == min(max_ups, 2)  # 2 further parks here with room for the catheter
+    assert n_up == min(max_ups, 3)  # 3 further parks here with room for the catheter
+    # (taken back at the first park: a catheter parked where the stall left it has 2)
     for i in catch:  # the wire held, the catheter up, twice the follow gap behind the wire
         wire = moves[i].guidewire_insertion_mm
         assert wire == pytest.approx(moves[i - 1].guidewire_insertion_mm)

@@ -99,6 +99,29 @@ def test_back_projection_picks_the_wall_crossing_nearest_the_prediction(classic)
     assert np.isfinite(q).all()
 
 
+def test_back_projection_keeps_the_predicted_depth_when_only_other_vessels_are_on_the_ray(
+        classic):
+    """A ray that misses the tip's vessel (its image on the wall, the registration off)
+    still crosses others: a crossing more than max_depth_jump_mm deeper or shallower than
+    the prediction is not taken for the tip; the ray point at the prediction's depth is."""
+    an, carm = classic
+    reg = Registration.identity()
+    caster = WallRayCaster(an)
+    p = an.face_centers[np.nonzero(an.wall_faces)[0][123]]
+    px = carm.project(p[None])[0]
+    o, d = carm.pixel_ray(px)
+    t, hits = caster.hits(o, d)
+    t_p = float((p - o) @ d)
+    far = o + (t.max() + 50.0) * d  # on the ray, 50 mm beyond its last crossing
+    q = back_project(px, carm, reg, prediction_mm=far, caster=caster)
+    np.testing.assert_allclose(q, far, atol=1e-6)
+    wide = back_project(px, carm, reg, prediction_mm=far, caster=caster,
+                        max_depth_jump_mm=np.inf)
+    np.testing.assert_allclose(wide, hits[-1], atol=1e-6)  # ungated: the deepest crossing
+    near = back_project(px, carm, reg, prediction_mm=o + (t_p + 10.0) * d, caster=caster)
+    assert np.linalg.norm(hits - near, axis=1).min() < 1e-6  # within the gate: a crossing
+
+
 def test_back_projection_undoes_the_registration(classic):
     an, carm = classic
     truth = _true_pose(carm, 5.0, (4.0, -3.0, 2.0))

@@ -1,4 +1,5 @@
-"""`navigator anatomy build|check`: write phantoms, diagnose and repair vessel meshes.
+"""`navigator anatomy build|check|centerlines|orient`: write phantoms, diagnose and repair
+vessel meshes, derive landmarks, put a mesh in LPS.
 
 Exit codes of `check`: 0 usable by the planner, 1 diagnosed unusable (every problem
 listed), 2 the input could not be read at all (one red line).
@@ -10,6 +11,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import typer
 
 from navigator.errors import NavigatorError
@@ -125,6 +127,28 @@ def centerlines(directory: Path = typer.Argument(..., help="folder of Slicer cen
     for k, v in marks.items():
         typer.echo(f"{k:<17} {len(v)} points, last at ({', '.join(f'{x:.1f}' for x in v[-1])})")
     typer.echo(f"wrote {output}")
+
+
+@anatomy_app.command("orient")
+def orient(mesh: str = typer.Argument(..., help="mesh path (.stl/.obj/.ply)"),
+           output: Path = typer.Option(..., "-o", "--output",
+                                       help="mesh to write (its .mrk.json goes beside it)"),
+           annotations: Path = typer.Option(None, "--annotations",
+                                            help=".mrk.json (default: <stem>.mrk.json beside the mesh)")):
+    """Write the mesh and its landmarks in LPS, the axes relabelled by the landmarks."""
+    from navigator.anatomy import load, save
+    from navigator.anatomy.orient import describe, lps_rotation, oriented
+
+    try:
+        anatomy = load(mesh, str(annotations) if annotations else None)
+        r = lps_rotation(anatomy)
+        written = save(oriented(anatomy, r), output)
+    except NavigatorError as err:
+        _fail(err)
+    same = np.allclose(r, np.eye(3))
+    typer.echo(f"{mesh}: {'already in LPS' if same else describe(r)}")
+    for p in written:
+        typer.echo(f"wrote {p}")
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:

@@ -180,7 +180,23 @@ def _annotation_findings(anatomy: Anatomy, ann: str, require: bool, with_regions
         if with_regions and not len(far) and label not in TARGETS:
             entry["region_faces"] = int(len(R.region_faces(anatomy, P)))
         labels.append(entry)
+    out.extend(_axes_findings(anatomy, ann))
     return out, labels
+
+
+def _axes_findings(anatomy: Anatomy, ann: str) -> list[V.Finding]:
+    """A warning when the landmarks say the mesh is not in LPS (`orient.lps_rotation`)."""
+    from navigator.anatomy.orient import NEEDED, describe, lps_rotation
+
+    if not all(k in anatomy.landmarks for k in NEEDED):
+        return []
+    r = lps_rotation(anatomy)
+    if np.allclose(r, np.eye(3)):
+        return []
+    return [V.Finding("warning", "not_lps",
+                      f"{ann}: by its landmarks the mesh is not in LPS (x patient left, y "
+                      f"posterior, z superior) but needs {describe(r)}; the C-arm's angles "
+                      "assume LPS: `navigator anatomy orient` writes it so")]
 
 
 def inspect(spec: str, annotations: str | None = None, units: str = "mm",
