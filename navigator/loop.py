@@ -1077,11 +1077,11 @@ class NavigationLoop:
         at `sent`: the catheter fed since only bowed into the arch with the wire. True when
         it moved back (sent as a move of its own, and looked at: "take_back")."""
         st = self.state
-        cath = float(sent["catheter_insertion_mm"])
+        cath = stalled = float(sent["catheter_insertion_mm"])
         if self.limits.park_take_back and np.isfinite(st.window_catheter_mm):
             cath = max(min(cath, st.window_catheter_mm), self.limits.min_insertion_mm)
         st.catheter_parked_mm = cath
-        if cath >= float(sent["catheter_insertion_mm"]) - 0.5:
+        if cath >= stalled - 0.5:
             return False
         self._move_parked_catheter("take_back")
         return True
