@@ -32,7 +32,11 @@ the route is planned from only when no step of the plan has had it in the route:
 back-projection may take the route's vessel for the branch it is in, and the new route then
 leads where the tip is not); when no route leaves from there either, the roll search starts
 over from a turned base, up to max_replans. From the fifth retry on, the following
-catheter comes CATHETER_LEAD_MM closer behind the wire. A tip that does not advance with the
+catheter comes CATHETER_LEAD_MM closer behind the wire. With lead_after_replans set, once
+that many replans are done a retry whose tip is off the route but in no wrong branch is
+wire-led: both tools are pulled back lead_back_mm further and the wire alone advances
+again, the catheter parked where the pull-back left it (pushed together, the tools slide
+past the ostium into the vessel that goes on). A tip that does not advance with the
 wire fed (stall_mm) is retried the same way, its useless insertion taken back, except within
 park_within_mm of the route's end: there the following catheter is taken back to where it
 was sent when the tip was last on schedule and stays there, the wire held, and the wire
@@ -168,6 +172,14 @@ class LoopLimits:
                                    # 116 and vertebral LCCA 114 lost, README)
     max_catch_ups: int = 1         # catch-ups per run: each pulls the wire's tip back
                                    # 5-10 mm on the twin
+    lead_after_replans: int | None = None  # None: never. From this many replans on (a
+                                   # roll search spent), a retry with the tip off the route
+                                   # in no wrong branch is wire-led: both tools pulled back
+    lead_back_mm: float = 10.0     # this much further, then the wire alone advances, the
+                                   # catheter parked (stEVE RCCA: pushed together, the tools
+                                   # slide past the BCA's ostium into the ascending aorta).
+                                   # 1 gains stEVE RCCA runs and loses 3 of the 288 phantom
+                                   # runs (`bench loop --modes closed,closed-wire-led`, README)
     wrong_branch_mm: float = 1.0   # a back-projected tip in a wrong branch (an avoid region)
                                    # this far outside the route's 3D corridor (vessel radius
                                    # + lumen_margin_mm) is off the route, though its image
@@ -1002,7 +1014,7 @@ class NavigationLoop:
                     arrival = None  # the catch-up came between that frame and the next
             elif dec.kind == "retry":
                 st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
-                self._retry(axes)
+                self._retry(axes, self._wire_led(obs))
                 arrival = None  # the retry's own moves came between that frame and the next
             elif dec.kind == "skip":
                 self._skip_to(dec.node)
@@ -1023,7 +1035,7 @@ class NavigationLoop:
                     st.retries = 0
                     self._emit("search_again", roll_offset_deg=st.roll_offset_deg,
                                replans=st.replans)
-                    self._retry(axes)
+                    self._retry(axes, self._wire_led(obs))
                     arrival = None
                 if self.fresh_arrival is not None:
                     arrival, self.fresh_arrival = self.fresh_arrival, None
@@ -1179,16 +1191,19 @@ class NavigationLoop:
         return beside_contact_mm(np.asarray(tip_px, float), self.contacts_px[k],
                                  self.contacts_px, k, self.mm_per_px)
 
-    def _back_axes(self, axes: dict) -> dict:
+    def _back_axes(self, axes: dict, extra_mm: float = 0.0) -> dict:
         """The target `retract_mm` behind the last step whose tip was in the route (both
-        tools when the catheter follows), at the rolls the tools have now."""
+        tools when the catheter follows; the catheter not behind its floor), at the rolls the
+        tools have now; a wire-led retry pulls both `extra_mm` (mm) further, past the floor."""
         st, lim = self.state, self.limits
         g, floor = st.good_step, lim.min_insertion_mm
         back = target_axes(self.steps[g], st) if g >= 0 else dict(axes)
-        back["guidewire_insertion_mm"] = max(back["guidewire_insertion_mm"] - lim.retract_mm, floor)
+        back["guidewire_insertion_mm"] = max(back["guidewire_insertion_mm"] - lim.retract_mm
+                                             - extra_mm, floor)
         if st.catheter_follows:
-            back["catheter_insertion_mm"] = max(back["catheter_insertion_mm"] - lim.retract_mm,
-                                                st.catheter_floor_mm, floor)
+            back["catheter_insertion_mm"] = max(
+                max(back["catheter_insertion_mm"] - lim.retract_mm, st.catheter_floor_mm)
+                - extra_mm, floor)
         back["catheter_insertion_mm"] = min(back["catheter_insertion_mm"],
                                             back["guidewire_insertion_mm"])
         prev = st.last_axes or axes
@@ -1196,12 +1211,24 @@ class NavigationLoop:
             back[a] = prev[a]
         return back
 
-    def _retry(self, axes: dict) -> None:
+    def _wire_led(self, obs: Observation) -> bool:
+        """A retry from `obs` is wire-led: the catheter follows, lead_after_replans replans
+        are done and the tip is seen off the route but in no wrong branch (it went on past
+        the ostium; in a wrong branch the catheter's angled tip is what turns the wire out:
+        wire-led there too, bovine LCCA lost 15 of its 30 runs that replan)."""
+        st = self.state
+        after = self.limits.lead_after_replans
+        return bool(st.catheter_follows and after is not None and st.replans >= after
+                    and obs.found and obs.tip_mm is not None
+                    and not self.in_wrong_branch(np.asarray(obs.tip_mm, float)))
+
+    def _retry(self, axes: dict, wire_led: bool = False) -> None:
         """Closed-loop roll search: pull both tools back `retract_mm` behind where the tip was
         last in the route (out of the wrong branch's ostium), turn both by the next offset of
         RETRY_ROLLS_DEG from the roll that failed, and advance again step by step, observing
         after each: the first roll whose tip stays in the route past the trouble step is kept
-        (the retries count restarts there)."""
+        (the retries count restarts there). Wire-led (`_wire_led`): pulled back lead_back_mm
+        further, and the catheter stays there while the wire advances."""
         st, lim = self.state, self.limits
         st.catheter_parked_mm = float("nan")  # both tools are pulled back: it follows again
         # pulled back out of where it was aligned: the search turns from the roll before
@@ -1215,9 +1242,9 @@ class NavigationLoop:
         st.catheter_lead_mm = CATHETER_LEAD_MM if st.retries >= LEAD_AFTER_RETRIES else 0.0
         st.retries += 1
         g = st.good_step
-        back = self._back_axes(axes)
+        back = self._back_axes(axes, lim.lead_back_mm if wire_led else 0.0)
         self._emit("retry", attempt=st.retries, roll_offset_deg=st.roll_offset_deg,
-                   back_to_step=g, retract_mm=lim.retract_mm)
+                   back_to_step=g, retract_mm=lim.retract_mm, wire_led=wire_led)
         self._command(back, f"plan{st.replans}-retry{st.retries}-back-c{st.commands}", None)
         back = self._retract_into_route(back)
         turned = dict(back)  # then turn where the tools are free to turn
@@ -1227,6 +1254,8 @@ class NavigationLoop:
         if st.catheter_follows:
             turned["catheter_rotation_deg"] = ref["catheter_rotation_deg"]
         self._command(turned, f"plan{st.replans}-retry{st.retries}-turn-c{st.commands}", None)
+        if wire_led:  # the wire alone advances; the next retry, or a new plan, frees it
+            st.catheter_parked_mm = float(turned["catheter_insertion_mm"])
         # re-advance from the first step beyond the retracted insertion, observing each
         ins = [target_axes(s, st)["guidewire_insertion_mm"] for s in self.steps]
         nxt = next((i for i, v in enumerate(ins) if v > back["guidewire_insertion_mm"] + 0.5),

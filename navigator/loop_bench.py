@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 
 MODES = {
-    # name: (closed_loop, rotation, align onto the planned wall: LoopLimits.align_mm)
-    "closed": (True, "steered", True),
-    "closed-no-align": (True, "steered", False),
-    "open-steered": (False, "steered", False),
-    "open-paper": (False, "paper", False),
+    # name: (closed_loop, rotation, LoopLimits changed from the defaults)
+    "closed": (True, "steered", {}),
+    "closed-no-align": (True, "steered", {"align_mm": math.inf}),  # never onto the planned wall
+    "closed-wire-led": (True, "steered", {"lead_after_replans": 1}),
+    "open-steered": (False, "steered", {"align_mm": math.inf}),
+    "open-paper": (False, "paper", {"align_mm": math.inf}),
 }
 
 
@@ -42,9 +43,9 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     from navigator.errors import NavigatorError
     from navigator.loop import LoopLimits
 
-    closed, rotation, align = MODES[mode]
+    closed, rotation, changed = MODES[mode]
     rec = Path(out) / run_dir_name(anatomy, target, seed, mode)
-    limits = LoopLimits() if align else LoopLimits(align_mm=math.inf)
+    limits = LoopLimits(**changed)
     limits = limits if max_steps is None else replace(limits, max_steps=max_steps)
     cfg = RunConfig(anatomy=anatomy, target=target, seed=seed, record=rec, closed_loop=closed,
                     rotation=rotation, registration_error_mm=registration_error_mm(seed),

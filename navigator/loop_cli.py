@@ -144,7 +144,8 @@ def bench_loop_cmd(
     modes: str = typer.Option("closed,open-paper", "--modes",
                               help="Comma-separated: closed, closed-no-align (the closed "
                                    "loop without turning onto the planned wall), "
-                                   "open-steered, open-paper."),
+                                   "closed-wire-led (wire-led retries once a roll search "
+                                   "is spent), open-steered, open-paper."),
 ) -> None:
     """Closed loop vs open loop (the paper's way) on the digital twin with realistic losses
     and a 1-2 mm registration error: success, time, tracking error, corrections, latency."""

@@ -248,6 +248,12 @@ def test_bench_loop_modes_compare_the_closed_loop_with_and_without_aligning(tmp_
     session = json.loads((tmp_path / "classic-rcca-s0-closed-no-align" / "session.json")
                          .read_text())
     assert session["configuration"]["limits"]["align_mm"] is None  # inf: switched off
+    led = CliRunner().invoke(build_app(), args + ["--modes", "closed-wire-led"])
+    assert led.exit_code == 0, led.output
+    session = json.loads((tmp_path / "classic-rcca-s0-closed-wire-led" / "session.json")
+                         .read_text())
+    assert session["configuration"]["limits"]["lead_after_replans"] == 1
+    assert session["configuration"]["limits"]["align_mm"] == A.LoopLimits().align_mm
     bad = CliRunner().invoke(build_app(), args + ["--modes", "closed,sideways"])
     assert bad.exit_code != 0 and "sideways" in bad.output
 

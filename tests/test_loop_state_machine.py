@@ -607,8 +607,8 @@ def test_roll_found_at_one_trouble_spot_is_the_base_of_the_next_search():
     seen = []
     orig = loop._retry
 
-    def spy(axes):
-        orig(axes)
+    def spy(axes, *wire_led):
+        orig(axes, *wire_led)
         seen.append((loop.state.search_base_deg, loop.state.roll_offset_deg))
 
     loop._retry = spy
@@ -1226,3 +1226,63 @@ def test_a_retry_after_a_replan_pulls_back_into_the_route_behind_the_new_plans_s
     assert zs[0] == 0.0 and zs == sorted(zs) and zs[-1] == pytest.approx(start + 12.0)
     _out, start0, after0, _ev = _retry_after_a_replan(splice=False)
     assert start0 == start and min(after0) == 0.0  # to the start configuration
+
+
+def _spent_search(in_wrong_branch=None, lead_after=1):
+    """A following plan whose tip goes off past z = 22 mm; one retry, then a replan, and the
+    tip goes off the new plan too (`OffPastEachStart`)."""
+    clock, robot, plans, events = Clock(), RollRobot(), [], []
+
+    def replan(start_mm, direction):
+        plans.append((robot.insertion, robot.rotation))
+        plan = following_plan(10.0, n=4)
+        for n in plan["nodes"]:
+            n["point"][2] += start_mm[2]
+        return plan
+
+    loop = make_loop(robot, OffPastEachStart(robot, clock, plans), clock,
+                     plan=following_plan(10.0, n=8), replan=replan, max_retries=1,
+                     retract_mm=2.0, lead_back_mm=4.0, in_wrong_branch=in_wrong_branch,
+                     lead_after_replans=lead_after)
+    loop.at_goal = lambda m, p: False
+    loop.sink = events.append
+    out = loop.run()
+    retries = [e for e in events if e["type"] == "retry"]
+    return loop, robot, out, retries
+
+
+def test_once_a_roll_search_is_spent_the_retries_are_wire_led():
+    """Before the first replan a retry pulls both tools back and re-advances them together;
+    from lead_after_replans replans on, with the tip off the route but in no wrong branch
+    (it went on past the ostium), it pulls both lead_back_mm further and the wire alone
+    re-advances, the catheter parked where the pull-back left it."""
+    loop, robot, out, retries = _spent_search()
+    assert out.replans == 1 and [r["wire_led"] for r in retries] == [False, True]
+
+    def after(prefix):  # the moves from a retry's pull-back to the next decision's step
+        names = [i for i, _m in robot.moves]
+        first = next(n for n, i in enumerate(names) if i.startswith(prefix + "-back"))
+        return [m for _i, m in robot.moves[first:first + 4]]
+
+    together = after("plan0-retry1")
+    assert together[-1].catheter_insertion_mm > together[0].catheter_insertion_mm
+    led = after("plan1-retry1")
+    good = loop.state.base["guidewire_insertion_mm"]  # the new plan's start: its good step
+    assert led[0].guidewire_insertion_mm == pytest.approx(good - 2.0 - 4.0)
+    assert led[0].catheter_insertion_mm > 0.0
+    assert led[-1].guidewire_insertion_mm > led[1].guidewire_insertion_mm
+    assert {m.catheter_insertion_mm for m in led[1:]} == {led[0].catheter_insertion_mm}
+
+
+def test_a_retry_from_a_wrong_branch_is_never_wire_led():
+    """The tip off the route in a wrong branch: the catheter's angled tip is what turns the
+    wire out of it, so the retries after the replan push both tools together again."""
+    _loop, robot, out, retries = _spent_search(in_wrong_branch=lambda tip: tip[0] > 2.0)
+    assert out.replans == 1 and len(retries) == 2 and not any(r["wire_led"] for r in retries)
+    after = [m for i, m in robot.moves if i.startswith("plan1-step")]
+    assert after[-1].catheter_insertion_mm > after[0].catheter_insertion_mm
+
+
+def test_retries_are_never_wire_led_by_default():
+    _loop, robot, out, retries = _spent_search(lead_after=L.LoopLimits().lead_after_replans)
+    assert out.replans == 1 and len(retries) == 2 and not any(r["wire_led"] for r in retries)
