@@ -1070,9 +1070,9 @@ class NavigationLoop:
         last on schedule, at most its insertion in `sent`, the axes of the step that
         stalled). Parked already, with its tip seen in `obs` catch_up_depth_mm into the
         route's last vessel, it first catches up park_catch_up_mm over the held wire
-        (`_catch_up`); True when it moved either way. On the twin a catheter pushed from the aorta loops
-        there and pulls the wire back (classic LCCA 2 and 4: the tip from 94 to 78 mm into
-        the LCCA, and out of the view)."""
+        (`_catch_up`); True when it moved either way. On the twin a catheter pushed from the
+        aorta loops there and pulls the wire back (classic LCCA 2 and 4: the tip from 94 to
+        78 mm into the LCCA, and out of the view)."""
         st = self.state
         moved, depth = False, self._catheter_depth_mm(obs)
         if not np.isfinite(st.catheter_parked_mm):

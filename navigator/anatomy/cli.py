@@ -11,7 +11,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import typer
 
 from navigator.errors import NavigatorError
@@ -137,7 +136,7 @@ def orient(mesh: str = typer.Argument(..., help="mesh path (.stl/.obj/.ply)"),
                                             help=".mrk.json (default: <stem>.mrk.json beside the mesh)")):
     """Write the mesh and its landmarks in LPS, the axes relabelled by the landmarks."""
     from navigator.anatomy import load, save
-    from navigator.anatomy.orient import describe, lps_rotation, oriented
+    from navigator.anatomy.orient import describe, in_lps, lps_rotation, oriented
 
     try:
         anatomy = load(mesh, str(annotations) if annotations else None)
@@ -145,8 +144,7 @@ def orient(mesh: str = typer.Argument(..., help="mesh path (.stl/.obj/.ply)"),
         written = save(oriented(anatomy, r), output)
     except NavigatorError as err:
         _fail(err)
-    same = np.allclose(r, np.eye(3))
-    typer.echo(f"{mesh}: {'already in LPS' if same else describe(r)}")
+    typer.echo(f"{mesh}: {'already in LPS' if in_lps(r) else describe(r)}")
     for p in written:
         typer.echo(f"wrote {p}")
 

@@ -186,12 +186,12 @@ def _annotation_findings(anatomy: Anatomy, ann: str, require: bool, with_regions
 
 def _axes_findings(anatomy: Anatomy, ann: str) -> list[V.Finding]:
     """A warning when the landmarks say the mesh is not in LPS (`orient.lps_rotation`)."""
-    from navigator.anatomy.orient import NEEDED, describe, lps_rotation
+    from navigator.anatomy.orient import NEEDED, describe, in_lps, lps_rotation
 
     if not all(k in anatomy.landmarks for k in NEEDED):
         return []
     r = lps_rotation(anatomy)
-    if np.allclose(r, np.eye(3)):
+    if in_lps(r):
         return []
     return [V.Finding("warning", "not_lps",
                       f"{ann}: by its landmarks the mesh is not in LPS (x patient left, y "

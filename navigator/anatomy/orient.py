@@ -37,6 +37,14 @@ def _proper_axis_rotations() -> list[np.ndarray]:
     return out
 
 
+_AXIS_ROTATIONS = tuple(_proper_axis_rotations())
+
+
+def in_lps(rotation: np.ndarray) -> bool:
+    """`lps_rotation` found nothing to relabel: the mesh is in LPS already."""
+    return bool(np.allclose(rotation, np.eye(3)))
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
@@ -57,7 +65,7 @@ def lps_rotation(anatomy: Anatomy) -> np.ndarray:
     def score(r: np.ndarray) -> float:
         return (r @ superior)[2] + (r @ left)[0] + (r @ arch) @ _LEFT_POSTERIOR
 
-    return max(_proper_axis_rotations(), key=score)
+    return max(_AXIS_ROTATIONS, key=score)
 
 
 def oriented(anatomy: Anatomy, rotation: np.ndarray) -> Anatomy:
