@@ -16,7 +16,7 @@ from typing import Callable
 import numpy as np
 
 from navigator.errors import InputError
-from navigator.loop import LoopLimits, NavigationLoop, Outcome, node_points
+from navigator.loop import LoopLimits, NavigationLoop, Outcome, node_points, second_plane_says
 from navigator.twin.rig import TwinSettings, truth_json
 
 OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm=math.inf,
@@ -58,6 +58,12 @@ class RunConfig:
     # at the arch top in A/P; 3 of 6 reached the goal in LAO 45, same code otherwise).
     view_deg: tuple[float, float] | None = None
     twin_view_deg: tuple[float, float] = (45.0, 0.0)
+    # The twin's biplane: its second plane (deg), which confirms a goal and finds one the
+    # main plane cannot tell (`navigator.loop`, second_view). None: one plane.
+    twin_plane_b_deg: tuple[float, float] | None = (-45.0, 0.0)
+    twin_biplane_tracking: bool = False    # every observed tip triangulated from both planes
+                                           # (not only at the goal; `bench loop` mode
+                                           # closed-biplane)
 
     def check(self) -> None:
         """Refuse, before any planning or motion, a run that cannot start (InputError)."""
@@ -130,21 +136,40 @@ def visible_landmarks(anatomy, carm, margin_px: float = 20.0) -> list[str]:
     return out
 
 
-def simulated_registration(anatomy, carm, error_mm: float, seed: int):
-    """Register from the landmarks the twin's C-arm sees, each displaced by `error_mm` in a
-    random direction (annotation and picking error): returns (Registration, pixels)."""
-    from navigator.registration import register_from_pixels
-
+def picked_landmarks(anatomy, carm, error_mm: float, seed: int) -> dict[str, np.ndarray]:
+    """label -> (3,) mm: the landmarks the twin's C-arm sees, each displaced by `error_mm`
+    in a random direction (annotation and picking error)."""
     rng = np.random.default_rng(seed)
     labels = visible_landmarks(anatomy, carm)
     if len(labels) < 2:
         raise InputError("fewer than 2 landmarks are visible to the C-arm; cannot register")
-    pixels = {}
+    out = {}
     for lab in labels:
         d = rng.normal(size=3)
-        p = anatomy.landmarks[lab][0] + error_mm * d / np.linalg.norm(d)
-        pixels[lab] = carm.project(p[None])[0]
+        out[lab] = anatomy.landmarks[lab][0] + error_mm * d / np.linalg.norm(d)
+    return out
+
+
+def simulated_registration(anatomy, carm, error_mm: float, seed: int):
+    """Register from the picked landmarks (`picked_landmarks`) as the C-arm sees them:
+    returns (Registration, pixels)."""
+    from navigator.registration import register_from_pixels
+
+    pixels = {lab: carm.project(p[None])[0]
+              for lab, p in picked_landmarks(anatomy, carm, error_mm, seed).items()}
     return register_from_pixels(carm, anatomy, pixels), pixels
+
+
+def simulated_biplane_registration(anatomy, carm_a, carm_b, error_mm: float, seed: int):
+    """The same picked landmarks seen by both planes of the twin's biplane
+    (`registration.register_biplane`)."""
+    from navigator.registration import landmark_point, register_biplane
+
+    picked = picked_landmarks(anatomy, carm_a, error_mm, seed)
+    labels = tuple(picked)
+    P = np.asarray([picked[lab] for lab in labels])
+    return register_biplane(carm_a, carm_b, [landmark_point(anatomy, lab) for lab in labels],
+                            carm_a.project(P), carm_b.project(P), labels=labels)
 
 
 def goal_sphere(anatomy, target: str) -> tuple[np.ndarray, float]:
@@ -182,6 +207,48 @@ def goal_checker(anatomy, target: str, registration, carm, margin_mm: float = GO
         return bool(np.linalg.norm(np.asarray(tip_px, float) - goal_px) * mmpp <= tol)
 
     return at_goal
+
+
+GOAL_REFUTED_MM = 2.0  # a tip the two planes put this far outside the goal ball is not in it
+                       # (the registration's 1-2 mm error moves both planes' rays alike)
+
+
+def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARGIN_MM,
+                        refuted_mm: float = GOAL_REFUTED_MM):
+    """second_view(obs) -> dict for the loop: the tip triangulated from both planes
+    (`perception.SecondView`) against the goal ball (`goal_sphere`): "goal" inside it by
+    `margin_mm`, "not_goal" more than `refuted_mm` outside it, else "unsure". Planes that
+    disagree (their rays pass apart) still refute a goal whose projection, a disk in plane
+    B, the tip's image there lies `refuted_mm` outside (a point in a ball projects into
+    its disk in every view)."""
+    c, radius = goal_sphere(anatomy, target)
+    goal_px_b = view.registration.project(view.carm_b, c[None])[0]
+    mmpp_b = float(view.carm_b.mm_per_px_at_isocentre)
+
+    def second_view(obs) -> dict:
+        seen = view.look(obs.tip_px, obs.tip_mm)
+        truth = (seen.get("truth") or {}).get("guidewire_tip")
+        px_b = seen.get("tip_px_b")
+        off_b = (None if px_b is None else
+                 float(np.linalg.norm(np.asarray(px_b) - goal_px_b)) * mmpp_b)
+        out = {"found": seen["found"], "reason": seen["reason"], "plane_b_frame": seen.get(
+               "frame_index", -1), "tip_px_b": _list(px_b), "gap_mm": seen.get("gap_mm"),
+               "goal_radius_mm": radius, "plane_b_goal_offset_mm": off_b,
+               "verdict": "not_goal" if off_b is not None and off_b > radius + refuted_mm
+               else "unsure", "true_tip_mm": _list(truth)}
+        if not seen["found"]:
+            return out
+        d = float(np.linalg.norm(seen["tip_mm"] - c))
+        verdict = ("goal" if d <= max(1.0, radius - margin_mm) else
+                   "not_goal" if d > radius + refuted_mm else "unsure")
+        return {**out, "verdict": verdict, "tip_mm": _list(seen["tip_mm"]),
+                "goal_distance_mm": d}
+
+    return second_view
+
+
+def _list(v) -> list[float] | None:
+    return None if v is None else [float(x) for x in np.ravel(v)]
 
 
 def in_detector(carm, px, margin_px: float) -> np.ndarray:
@@ -573,12 +640,16 @@ class _Sinks:
             return
         if self.writer is not None:
             self.writer.append_event(ev)
-        if self.logger is not None and ev.get("type") in ("state", "decision", "replan"):
+        if self.logger is not None and ev.get("type") in ("state", "decision", "replan",
+                                                          "second_view"):
             t = ev["t"] - self.t0
             if ev["type"] == "decision":
                 d = ev["decision"]
                 text = f"step {d['step']}: {d['kind']}: {d['reason']}"
                 level = "WARN" if d["kind"] in ("hold", "replan", "correct") else "INFO"
+            elif ev["type"] == "second_view":
+                text = f"{ev['why']}: {second_plane_says(ev)}"
+                level = "WARN" if ev["verdict"] == "not_goal" else "INFO"
             else:
                 text, level = f"{ev['type']}: {ev.get('state', '')} {ev.get('reason', '')}", "INFO"
             self.logger.log_state(t, text, level)
@@ -784,6 +855,20 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         perception = Perception(source, carm, registration, anatomy, on_frame=sinks.frame,
                                 clock=clock)
         warm_up_perception(carm, [twin.render_sample()] if twin is not None else [])
+        second_view = None
+        if twin is not None and cfg.twin_plane_b_deg is not None and cfg.closed_loop:
+            from navigator.perception import SecondView
+
+            plane_b = carm.with_view(*map(float, cfg.twin_plane_b_deg))
+            biplane = simulated_biplane_registration(anatomy, carm, plane_b,
+                                                     cfg.registration_error_mm, cfg.seed)
+            view_b = SecondView(twin.plane(plane_b), carm, plane_b, biplane)
+            second_view = second_view_checker(anatomy, cfg.target, view_b)
+            if cfg.twin_biplane_tracking:
+                perception.plane_b = view_b
+            if writer is not None:
+                writer.update_session({"plane_b": {"carm": plane_b.to_dict(),
+                                                   "registration": biplane.to_dict()}})
 
         def in_view(p) -> bool:  # the loop must see the tip along the whole new route
             return route_in_view(carm, registration, [n.point for n in p.nodes])
@@ -803,7 +888,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               node_radius=lambda pts: node_radii(anatomy, pts), clock=clock,
                               in_wrong_branch=wrong_branch_checker(anatomy, cfg.target),
                               idle=lambda: (sinks.drain(), collector.step()),
-                              near_edge=near_edge(carm))
+                              near_edge=near_edge(carm), second_view=second_view)
         loop_ref.append(loop)
         say(f"executing {len(exec_plan['steps'])} steps "
             f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")

@@ -68,7 +68,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
@@ -196,6 +196,11 @@ class LoopLimits:
     min_exposed_mm: float = 8.0    # a new plan starts with at least this much wire out of
                                    # a following catheter (a wire pulled back into it by the
                                    # retractions can be neither seen nor steered)
+    max_second_looks: int = 8      # a biplane's second plane is asked at most this often
+                                   # per run (`second_view`: confirm a goal, or find it when
+                                   # the steps run out)
+    refuted_mm: float = 2.0        # a goal the second plane refuted is not claimed again
+                                   # while the tip's image stays this close to where it was
 
     def __post_init__(self) -> None:
         if not 0 < self.correct_mm <= self.replan_mm <= self.max_deviation_mm:
@@ -271,6 +276,8 @@ class LoopState:
     align_offset_deg: float = 0.0  # the part of roll_offset_deg the alignments turned
     step_aligns: int = 0           # ... at the current step
     catch_ups: int = 0             # the parked catheter brought up over the held wire
+    second_looks: int = 0          # the second plane asked so far
+    refuted_px: np.ndarray | None = None  # where the tip was when it refuted a goal (px)
 
 
 def _floats(v) -> list[float] | None:
@@ -280,7 +287,7 @@ def _floats(v) -> list[float] | None:
 
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
 LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up", "take_back",
-               "watch")
+               "watch", "second_view")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
@@ -713,6 +720,14 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                     dev, short)
 
 
+def second_plane_says(seen: dict) -> str:
+    """A second plane's report (`NavigationLoop` second_view) in words."""
+    d = seen.get("goal_distance_mm")
+    where = f", the tip {d:.1f} mm from the goal's centre" if d is not None else ""
+    why = f" ({seen['reason']})" if seen.get("reason") else ""
+    return f"second plane: {seen['verdict']}{where}{why}"
+
+
 def decide_blind(k: int, blind_steps: int, limits: LoopLimits) -> Decision:
     """The decision after a step whose tip cannot be observed (its node outside the view or
     the wire inside the catheter): open loop, for at most max_blind_steps steps in a row."""
@@ -781,6 +796,10 @@ class NavigationLoop:
     there and then lost has left the view: the loop retracts instead of turning the wire.
     in_wrong_branch: (3,) mm -> bool, the tip lies in a branch off the route (no route
     starts there): when replanning fails there, the tools are pulled back until it is out.
+    second_view: Observation -> dict, a biplane's second plane on the tip seen in the
+    observation: its "verdict" ("goal", "not_goal" or "unsure") and what it was taken from.
+    A goal the main plane sees is claimed unless the second plane refutes it; when the
+    steps run out, the second plane is asked whether the tip is at the goal after all.
     """
 
     def __init__(self, robot, observer: Observer, plan, project: Callable,
@@ -792,8 +811,10 @@ class NavigationLoop:
                  node_radius: Callable[[np.ndarray], np.ndarray] | None = None,
                  idle: Callable[[], None] | None = None,
                  near_edge: Callable[[np.ndarray], bool] | None = None,
-                 in_wrong_branch: Callable[[np.ndarray], bool] | None = None):
+                 in_wrong_branch: Callable[[np.ndarray], bool] | None = None,
+                 second_view: Callable[[Observation], dict] | None = None):
         self.idle = idle or (lambda: None)
+        self.second_view = second_view
         self.in_wrong_branch = in_wrong_branch or (lambda tip_mm: False)
         self.near_edge = near_edge or (lambda px: False)
         self.observable = observable or (lambda px, axes: True)
@@ -959,32 +980,67 @@ class NavigationLoop:
                 return obs, dec
             st.blind_steps = 0
             at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
+            refuted = at_goal and self._refuted_here(obs)
             wrong = (wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
                                             self.radii, lim) if obs.found else float("nan"))
-            dec = decide(obs, self.points_px[k], self.points[k], self.points, k,
-                         self.mm_per_px, lim, st, now, at_goal, k == len(self.points) - 1,
-                         self.points_px, self.radii, wrong, self.contacts_px[k],
-                         self.contacts_px)
+            dec = self._decide(obs, k, now, at_goal and not refuted, wrong)
+            seen = self._second_look(obs, "confirm") if dec.kind == "goal" else {}
+            if seen.get("verdict") == "not_goal":
+                st.refuted_px, refuted = np.asarray(obs.tip_px, float), True
+                dec = self._decide(obs, k, now, False, wrong)
+            elif seen:
+                dec = replace(dec, reason=f"{dec.reason}; {second_plane_says(seen)}")
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=_floats(obs.tip_px),
                        tip_mm=_floats(obs.tip_mm),
                        expected_px=list(map(float, self.points_px[k])), state=self._counters(),
                        radius_mm=float(self.radii[k]), wrong_branch_mm=wrong,
+                       goal_refuted=bool(refuted),
                        clock={"now": now, "last_seen": st.last_seen, "last_frame": st.last_frame})
             # without a lost-tip limit (the open loop) nothing waits for the tip to reappear
             if obs.found or dec.kind != "continue" or not np.isfinite(lim.tip_lost_s):
                 return obs, dec
             self.idle()  # no command waits on a coast: the logging queued so far is done now
 
+    def _decide(self, obs: Observation, k: int, now: float, at_goal: bool,
+                wrong: float) -> Decision:
+        return decide(obs, self.points_px[k], self.points[k], self.points, k, self.mm_per_px,
+                      self.limits, self.state, now, at_goal, k == len(self.points) - 1,
+                      self.points_px, self.radii, wrong, self.contacts_px[k], self.contacts_px)
+
+    def _refuted_here(self, obs: Observation) -> bool:
+        """The second plane refuted a goal with the tip's image within refuted_mm of here."""
+        at = self.state.refuted_px
+        return at is not None and float(np.linalg.norm(np.asarray(obs.tip_px, float) - at)
+                                        ) * self.mm_per_px <= self.limits.refuted_mm
+
+    def _second_look(self, obs: Observation | None, why: str) -> dict:
+        """The second plane's report (logged) on the tip seen in `obs` (None: in a fresh
+        frame of the main plane); {} without a second plane or looks left
+        (max_second_looks), or with the tip not seen in the main plane."""
+        st = self.state
+        if self.second_view is None or st.second_looks >= self.limits.max_second_looks:
+            return {}
+        obs = self.observer.observe(after=self.clock()) if obs is None else obs
+        st.second_looks += 1
+        seen = self.second_view(obs) if obs.found else {"verdict": "unsure",
+                                                        "reason": "tip not seen"}
+        self._emit("second_view", why=why, frame_index=obs.frame_index,
+                   tip_px=_floats(obs.tip_px), **seen)
+        return seen
+
     def _execute(self) -> tuple[str, str]:
         st, lim = self.state, self.limits
         arrival = None
         while True:
-            if st.step >= len(self.steps):
-                return STEPS_EXHAUSTED, "all plan steps executed without reaching the goal"
-            if st.commands >= lim.max_steps:
-                return STEPS_EXHAUSTED, f"{st.commands} commands sent without reaching the goal"
+            if st.step >= len(self.steps) or st.commands >= lim.max_steps:
+                why = ("all plan steps executed" if st.step >= len(self.steps)
+                       else f"{st.commands} commands sent")
+                seen = self._second_look(None, "end")
+                if seen.get("verdict") == "goal":
+                    return GOAL, f"{why}; {second_plane_says(seen)}"
+                return STEPS_EXHAUSTED, f"{why} without reaching the goal"
             k = st.step + 1  # node the step should bring the tip to
             axes = target_axes(self.steps[st.step], st)
             if (over := self._overfeed_mm(axes)) > lim.max_overfeed_mm:

@@ -12,10 +12,12 @@ from pathlib import Path
 import numpy as np
 
 MODES = {
-    # name: (closed_loop, rotation, LoopLimits changed from the defaults)
+    # name: (closed_loop, rotation, LoopLimits changed from the defaults[, RunConfig changed])
     "closed": (True, "steered", {}),
     "closed-no-align": (True, "steered", {"align_mm": math.inf}),  # never onto the planned wall
     "closed-wire-led": (True, "steered", {"lead_after_replans": 1}),
+    "closed-one-plane": (True, "steered", {}, {"twin_plane_b_deg": None}),  # no second plane
+    "closed-biplane": (True, "steered", {}, {"twin_biplane_tracking": True}),  # every tip 3D
     "open-steered": (False, "steered", {"align_mm": math.inf}),
     "open-paper": (False, "paper", {"align_mm": math.inf}),
 }
@@ -42,15 +44,16 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     from navigator.app import RunConfig, run_navigation
     from navigator.errors import NavigatorError
     from navigator.loop import LoopLimits
+    from navigator.recording import Recording
 
-    closed, rotation, changed = MODES[mode]
+    closed, rotation, changed, *config = MODES[mode]
     rec = Path(out) / run_dir_name(anatomy, target, seed, mode)
     limits = LoopLimits(**changed)
     limits = limits if max_steps is None else replace(limits, max_steps=max_steps)
     cfg = RunConfig(anatomy=anatomy, target=target, seed=seed, record=rec, closed_loop=closed,
                     rotation=rotation, registration_error_mm=registration_error_mm(seed),
                     limits=limits, image_every=10, replan_budget_s=None,
-                    replan_iterations=REPEATABLE_REPLAN_ITERATIONS)
+                    replan_iterations=REPEATABLE_REPLAN_ITERATIONS, **(config or [{}])[0])
     row = {"anatomy": anatomy, "target": target.upper(), "seed": seed, "mode": mode}
     try:
         res = run_navigation(cfg)
@@ -66,6 +69,11 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
                                   "latency_over_budget",
                                   "true_tip_error_mm_max", "steps", "frames")})
     row["stage_ms"] = s["stage_ms"]
+    looks = [e for e in Recording.open(rec).events() if e.get("type") == "second_view"]
+    row["second_plane_refuted"] = sum(e["verdict"] == "not_goal" and e["why"] == "confirm"
+                                      for e in looks)
+    row["second_plane_goal_at_end"] = sum(e["verdict"] == "goal" and e["why"] == "end"
+                                          for e in looks)
     row["ended_in"] = ended_in(anatomy, res.final_true_tip_mm)
     depth = wrong_branch_depths_mm(anatomy, target, _true_tips(rec))
     row["wrong_branch_depth_mm_max"] = round(float(depth.max()), 1) if depth.size else None
@@ -142,6 +150,12 @@ def _agg(rows: list[dict]) -> dict:
     return {"runs": len(rows), "success_rate": round(len(ok) / max(len(rows), 1), 3),
             "success_rate_goal_faces": round(len(ok_faces) / max(len(rows), 1), 3),
             "loop_says_goal": sum(r.get("stop") == "goal" for r in rows),
+            "goals_claimed_not_there": sum(r.get("stop") == "goal" and not r.get("true_success")
+                                           for r in rows),
+            "goals_there_unclaimed": sum(r.get("stop") != "goal" and bool(r.get("true_success"))
+                                         for r in rows),
+            "second_plane_refuted": stat("second_plane_refuted", sum),
+            "second_plane_goal_at_end": stat("second_plane_goal_at_end", sum),
             "time_to_target_s_mean": (round(float(np.mean([r["duration_s"] for r in ok])), 2)
                                       if ok else None),
             "tracking_error_mm_max": stat("tracking_error_mm_max", max),
@@ -211,6 +225,35 @@ def run_bench(seeds: int, anatomies: list[str], targets: list[str], jobs: int,
                     "latency_ms_max": LATENCY_BUDGET_MS,
                     "replan_ms_max": 50.0},
             "recordings": None if tmp is not None else str(out), "machine": probe}
+
+
+def registration_bench(anatomies: list[str], seeds: int, first_seed: int = 0,
+                       error_mm: float = 1.5) -> dict:
+    """anatomy -> the registration's 3D error (mm) at the carotid goals (the LCCA's and
+    RCCA's distal landmarks) over the seeds' landmark picks (`error_mm` each): one plane
+    (what the loop's main plane registers) vs the twin's biplane. The view is the runs'
+    (LAO 45) centred on the goals and the ascending aorta."""
+    from navigator.anatomy import load
+    from navigator.app import RunConfig, simulated_biplane_registration, simulated_registration
+    from navigator.imaging.carm import load_carm
+
+    out = {}
+    for name in anatomies:
+        a = load(name)
+        goals = np.vstack([a.landmarks[k][-1] for k in ("LCCA", "RCCA")])
+        carm = load_carm().with_view(*RunConfig.twin_view_deg).centred_on(
+            np.vstack([goals, a.landmarks["ascending_aorta"][:1]]))
+        plane_b = carm.with_view(*RunConfig.twin_plane_b_deg)
+        errs = {"one_plane": [], "biplane": []}
+        for seed in range(first_seed, first_seed + seeds):
+            one, _px = simulated_registration(a, carm, error_mm, seed)
+            two = simulated_biplane_registration(a, carm, plane_b, error_mm, seed)
+            for key, reg in (("one_plane", one), ("biplane", two)):
+                errs[key].extend(np.linalg.norm(reg.to_world(goals) - goals, axis=1))
+        out[Path(name).stem] = {k: {"median": round(float(np.median(v)), 2),
+                                    "p90": round(float(np.percentile(v, 90)), 2),
+                                    "max": round(float(np.max(v)), 2)} for k, v in errs.items()}
+    return out
 
 
 def stall_probe(seconds: float = 3.0) -> dict:

@@ -40,6 +40,7 @@ def run_cmd(
     open_loop: bool = typer.Option(False, "--open-loop", help="Execute the plan without feedback (the paper's way)."),
     rotation: str = typer.Option("steered", "--rotation", help="steered (catheter backs the wire, roll searched by observation) or paper (the faithful IK of eq. wire_rotation)."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Hold after this many commands."),
+    one_plane: bool = typer.Option(False, "--one-plane", help="The twin without its biplane's second plane (RAO 45), which otherwise confirms a goal and looks when the steps run out."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Navigate to a target: plan, register, then command, observe and correct until the goal."""
@@ -53,6 +54,8 @@ def run_cmd(
     cfg = RunConfig(anatomy=anatomy, faces=faces, target=target, source=source, robot=robot,
                     record=record, rrd=rrd, connect=connect, landmarks=landmarks, seed=seed,
                     twin=TwinSettings(losses=twin), closed_loop=not open_loop, rotation=rotation)
+    if one_plane:
+        cfg = replace(cfg, twin_plane_b_deg=None)
     if max_steps is not None:
         cfg = replace(cfg, limits=replace(cfg.limits, max_steps=max_steps))
     cfg.check()
@@ -145,7 +148,8 @@ def bench_loop_cmd(
                               help="Comma-separated: closed, closed-no-align (the closed "
                                    "loop without turning onto the planned wall), "
                                    "closed-wire-led (wire-led retries once a roll search "
-                                   "is spent), open-steered, open-paper."),
+                                   "is spent), closed-one-plane (the twin without its "
+                                   "biplane's second plane), open-steered, open-paper."),
 ) -> None:
     """Closed loop vs open loop (the paper's way) on the digital twin with realistic losses
     and a 1-2 mm registration error: success, time, tracking error, corrections, latency."""
@@ -197,6 +201,28 @@ def bench_compare_cmd(
         print_comparison(cmp, before.name, after.name)
 
 
+def bench_registration_cmd(
+    seeds: int = typer.Option(20, "--seeds", min=1, help="Landmark picks per anatomy."),
+    anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies",
+                                  help="Phantoms or mesh paths with LCCA/RCCA landmarks."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """The registration's 3D error at the carotid goals, landmarks picked 1.5 mm off: one
+    C-arm plane vs the twin's biplane (the second plane's triangulation rests on it)."""
+    from navigator.loop_bench import registration_bench
+
+    res = registration_bench([a for a in anatomies.split(",") if a], seeds)
+    if as_json:
+        typer.echo(json.dumps(res))
+        return
+    typer.echo(f"3D registration error at the LCCA and RCCA goals, mm ({seeds} picks each)")
+    for name, r in res.items():
+        typer.echo(f"  {name:12s} one plane: median {r['one_plane']['median']:5.2f}  p90 "
+                   f"{r['one_plane']['p90']:5.2f}  max {r['one_plane']['max']:5.2f}   "
+                   f"biplane: median {r['biplane']['median']:5.2f}  p90 "
+                   f"{r['biplane']['p90']:5.2f}  max {r['biplane']['max']:5.2f}")
+
+
 def bench_warmup_cmd(
     jobs: Optional[int] = typer.Option(None, "--jobs", min=1, help="Cores (default: all)."),
     as_json: bool = typer.Option(False, "--json"),
@@ -217,10 +243,12 @@ def bench_warmup_cmd(
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add run, demo, replay, bench loop, bench compare and bench warmup."""
+    """Add run, demo, replay, bench loop, bench compare, bench warmup and bench
+    registration."""
     app.command("run")(run_cmd)
     app.command("demo")(demo_cmd)
     app.command("replay")(replay_cmd)
     bench.command("loop")(bench_loop_cmd)
     bench.command("compare")(bench_compare_cmd)
     bench.command("warmup")(bench_warmup_cmd)
+    bench.command("registration")(bench_registration_cmd)

@@ -62,6 +62,8 @@ class Perception:
         self.motion_of = motion_of
         self.live = getattr(source, "live", True)  # file frames arrive when they are read
         self._after = -float("inf")
+        self.plane_b: SecondView | None = None  # a biplane's second plane: every tip found
+                                                # is triangulated (else back-projected)
 
     def _read(self, after: float):
         """The next frame that arrived after `after` (a file source: its next frame), or a
@@ -84,6 +86,7 @@ class Perception:
             return Observation(self.clock(), False, event=item.kind,
                                meta={"message": item.message})
         frame = item
+        frame_b = self.plane_b.source.read() if self.plane_b is not None else None
         read_at = time.monotonic()
         arrival = float(frame.meta.get("arrival", frame.timestamp if self.live else read_at))
         moved = after > self._after if self.motion_of is None else bool(self.motion_of(frame))
@@ -109,6 +112,9 @@ class Perception:
             if not np.all(np.isfinite(tip_mm)):
                 tip_mm = None
             else:
+                if frame_b is not None:
+                    seen = self.plane_b.judge(frame_b, tip_px, tip_mm)
+                    tip_mm = seen["tip_mm"] if seen["found"] else tip_mm
                 self.last_tip_mm = tip_mm
         t3 = time.perf_counter()
         timings = {"segment_ms": (t1 - t0) * 1e3, "track_ms": (t2 - t1) * 1e3,
@@ -141,3 +147,49 @@ class Perception:
         if gap.min() * self.mm_per_px > self.settings.tool_end_gate_mm:
             return None, None
         return ends[int(np.argmin(gap))], std_mm / self.mm_per_px
+
+
+MAX_RAY_GAP_MM = 3.0  # the two planes' rays of one tip pass closer than this (registration
+                      # error, segmentation): further apart, the planes see different points
+
+
+class SecondView:
+    """A biplane's second plane: the tip seen there and triangulated with the main plane.
+
+    source: the second plane's FrameSource; carm_a / carm_b: the main / second plane's
+    calibration; registration: anatomy -> C-arm world, shared by both planes (one rig)."""
+
+    def __init__(self, source, carm_a, carm_b, registration,
+                 max_gap_mm: float = MAX_RAY_GAP_MM):
+        self.source, self.carm_a, self.carm_b = source, carm_a, carm_b
+        self.registration, self.max_gap_mm = registration, max_gap_mm
+
+    def look(self, tip_px, tip_mm=None) -> dict:
+        """The tip seen at `tip_px` (2,) px in the main plane (back-projected to `tip_mm`
+        (3,) mm, the second plane's prior), triangulated with the second plane's next
+        frame: {"found", "reason", "tip_mm" (3,) anatomy mm, "tip_px_b" (2,) px, "gap_mm",
+        "frame_index", "truth"}."""
+        return self.judge(self.source.read(), tip_px, tip_mm)
+
+    def judge(self, item, tip_px, tip_mm=None) -> dict:
+        """`look` on a frame (or SourceEvent) of the second plane read already."""
+        from navigator.imaging.segment import segment_wire
+        from navigator.imaging.sources import SourceEvent
+        from navigator.registration import triangulate
+
+        if isinstance(item, SourceEvent):
+            return {"found": False, "reason": f"second plane: {item.kind} {item.message}"}
+        prior = (None if tip_mm is None else
+                 self.registration.project(self.carm_b, np.asarray(tip_mm, float)[None])[0])
+        det = segment_wire(item.image, float(self.carm_b.mm_per_px_at_isocentre),
+                           prior_tip_px=prior)
+        out = {"found": False, "frame_index": int(item.meta.get("index", -1)),
+               "truth": item.meta.get("truth")}
+        if not det.found:
+            return {**out, "reason": f"second plane: no wire ({det.reason})"}
+        p, gap = triangulate(tip_px, self.carm_a, det.tip_px, self.carm_b, self.registration)
+        out.update(tip_px_b=np.asarray(det.tip_px, float), gap_mm=gap)
+        if not gap <= self.max_gap_mm:
+            return {**out, "reason": f"the planes' rays pass {gap:.1f} mm apart (limit "
+                                     f"{self.max_gap_mm:g} mm): they see different points"}
+        return {**out, "found": True, "reason": "", "tip_mm": p}

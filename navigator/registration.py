@@ -169,6 +169,42 @@ def register_landmarks(carm: CArm, points_mm: np.ndarray, pixels: np.ndarray,
     raise InputError(f"unknown registration method {method!r}; use auto, similarity or pnp")
 
 
+def register_biplane(carm_a: CArm, carm_b: CArm, points_mm: np.ndarray, pixels_a: np.ndarray,
+                     pixels_b: np.ndarray, labels: tuple[str, ...] = (),
+                     pick_sd_mm: float = 1.5, rotation_sd_deg: float = 2.0) -> Registration:
+    """2+ landmarks (N,3) mm seen in both planes of a biplane, (N,2) px each: the pose
+    most likely given their pixels, picked `pick_sd_mm` off (sd), and a turn of the
+    anatomy's axes from the patient's of `rotation_sd_deg` (sd; the mesh in LPS, the
+    patient supine; inf: any turn). One plane leaves the depth along its beam to the
+    landmarks' spread (at the phantoms' carotid goals 7-9 mm off, median), two fix it
+    (1.1-1.2 mm; `navigator bench registration`). Residuals: plane A's, then plane B's."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    px = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in (pixels_a, pixels_b)]
+    if len(pts) < 2 or any(len(p) != len(pts) for p in px):
+        raise InputError(f"a biplane registration needs 2+ landmarks with a pixel in each "
+                         f"plane; got {len(pts)} points, {len(px[0])} and {len(px[1])} pixels")
+    centre = pts.mean(0)  # turned about the landmarks' centre: the turn and the shift decouple
+    sd_px = pick_sd_mm / carm_a.mm_per_px_at_isocentre
+    sd_rot = math.radians(rotation_sd_deg)
+
+    def make(x) -> Registration:
+        rot = Rotation.from_rotvec(x[3:]).as_matrix()
+        return Registration(rot, centre + x[:3] - rot @ centre, "biplane", labels)
+
+    def fun(x):
+        reg = make(x)
+        return np.concatenate([(reg.project(c, pts) - p).ravel() / sd_px
+                               for c, p in zip((carm_a, carm_b), px)] + [x[3:] / sd_rot])
+
+    reg = make(least_squares(fun, np.zeros(6), xtol=1e-12, ftol=1e-12).x)
+    res = [_residuals(c, reg, pts, p) for c, p in zip((carm_a, carm_b), px)]
+    return Registration(reg.R, reg.t, "biplane", labels, np.concatenate([r[0] for r in res]),
+                        np.concatenate([r[1] for r in res]))
+
+
 def landmark_point(anatomy: Anatomy, spec: str) -> np.ndarray:
     """(3,) mm of a landmark spec 'label' (its first point) or 'label#k' (point k, -1 = last)."""
     label, _, idx = spec.partition("#")
@@ -294,3 +330,20 @@ def back_project(tip_px: np.ndarray, carm: CArm, registration: Registration, ana
     else:
         cost = (diff ** 2).sum(1)
     return pts[int(np.argmin(cost))]
+
+
+def triangulate(px_a, carm_a: CArm, px_b, carm_b: CArm,
+                registration: Registration) -> tuple[np.ndarray, float]:
+    """((3,) anatomy mm, mm): the point one pixel (2,) of each of two calibrated views
+    shows (a biplane's planes, one registration), the midpoint of the two rays' closest
+    approach, and how far apart the rays pass there (nan, inf: parallel rays)."""
+    o1, d1 = carm_a.pixel_ray(np.asarray(px_a, float))
+    o2, d2 = carm_b.pixel_ray(np.asarray(px_b, float))
+    w0, b = o1 - o2, float(d1 @ d2)
+    denom = 1.0 - b * b
+    if denom < 1e-9:
+        return np.full(3, np.nan), math.inf
+    s = (b * float(d2 @ w0) - float(d1 @ w0)) / denom
+    t = (float(d2 @ w0) - b * float(d1 @ w0)) / denom
+    p1, p2 = o1 + s * d1, o2 + t * d2
+    return registration.to_anatomy(0.5 * (p1 + p2))[0], float(np.linalg.norm(p1 - p2))

@@ -105,7 +105,9 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                                                          routes[0])
             k = min(k, len(pts) - 1)
             exp_px = np.asarray(ev.get("expected_px") or pts_px[k])
-            goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px))
+            # a goal the biplane's second plane refuted (recorded: its frames are not) is none
+            goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px)
+                        and not ev.get("goal_refuted", False))
             if ev.get("observable") is False:
                 got = decide_blind(k, state.blind_steps, limits)
             else:

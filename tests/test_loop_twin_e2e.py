@@ -68,6 +68,26 @@ def test_twin_ground_truth_never_reaches_the_controller(short_run):
     assert max(diffs) > 0.0
 
 
+def test_the_twins_second_plane_looks_when_the_steps_run_out_and_triangulates_the_tip(
+        short_run):
+    """The run's 30 commands are used up short of the goal: the biplane's second plane is
+    asked, and the tip triangulated from both planes (their registration pinned by the
+    landmarks in both) lies near the twin's true tip, seen in a fresh frame of the main
+    plane and the first of plane B's own. The session records plane B."""
+    res, rec = short_run
+    r = Recording.open(rec)
+    looks = [e for e in r.events() if e.get("type") == "second_view"]
+    assert res.outcome.stop == "steps_exhausted" and [e["why"] for e in looks] == ["end"]
+    look = looks[0]
+    assert look["found"] and look["plane_b_frame"] == 0 and look["gap_mm"] < 3.0
+    assert look["frame_index"] == r.events("frame")[-1]["index"]
+    err = np.linalg.norm(np.subtract(look["tip_mm"], look["true_tip_mm"]))
+    assert err < 2.0
+    assert look["verdict"] == "not_goal" and look["goal_distance_mm"] > 20.0
+    assert r.session["plane_b"]["registration"]["method"] == "biplane"
+    assert r.session["plane_b"]["carm"]["primary_deg"] == -45.0
+
+
 def test_replay_reproduces_the_recorded_decisions(short_run):
     _res, rec = short_run
     aligns = [e for e in Recording.open(rec).events() if e.get("type") == "align"]

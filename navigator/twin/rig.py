@@ -50,6 +50,8 @@ class DigitalTwin:
         self.mechanics = WireMechanics(anatomy, self.params, entry_point, entry_direction)
         self.renderer = FluoroRenderer(anatomy, carm)
         self.carm = carm
+        self._anatomy = anatomy
+        self._planes: dict = {}  # CArm -> [FluoroRenderer, frames rendered]: other planes
         self.pre_insert_mm = float(pre_insert_mm)
         self.robot = open_robot("sim", robot_config, speedup=settings.speedup)
         self._axes: tuple | None = None
@@ -77,14 +79,18 @@ class DigitalTwin:
             self._axes = key
         return self._shapes
 
-    def render(self):
-        """(image, truth dict) of the current tool shapes."""
+    def _draw(self, renderer, seed: int):
+        """(image, RenderTruth, ToolShapes): the current tool shapes drawn by `renderer`."""
         sh = self.shapes()
         g, c = self.params.guidewire, self.params.catheter
-        img, truth = self.renderer.render(sh.guidewire, sh.catheter, g.radius_mm, c.radius_mm,
-                                          roadmap=self.settings.roadmap, noise=self.settings.noise,
-                                          seed=self.settings.seed * 100_003 + self._frame,
-                                          bits=self.settings.bits)
+        img, truth = renderer.render(sh.guidewire, sh.catheter, g.radius_mm, c.radius_mm,
+                                     roadmap=self.settings.roadmap, noise=self.settings.noise,
+                                     seed=seed, bits=self.settings.bits)
+        return img, truth, sh
+
+    def render(self):
+        """(image, truth dict) of the current tool shapes."""
+        img, truth, sh = self._draw(self.renderer, self.settings.seed * 100_003 + self._frame)
         self._frame += 1
         return img, {
             "guidewire": sh.guidewire, "catheter": sh.catheter,
@@ -93,19 +99,30 @@ class DigitalTwin:
             "tip_axes": sh.tip_axes,
         }
 
+    def render_plane(self, carm):
+        """(image, truth dict) of the current tool shapes seen by another imaging plane
+        `carm` (a biplane's second plane: the twin's clock and its main plane's frame
+        sequence are left untouched)."""
+        if carm not in self._planes:
+            from navigator.imaging.render import FluoroRenderer
+
+            self._planes[carm] = [FluoroRenderer(self._anatomy, carm), 0]
+        plane = self._planes[carm]
+        img, truth, sh = self._draw(plane[0], self.settings.seed * 100_003 + 7_000_001 + plane[1])
+        plane[1] += 1
+        return img, {"guidewire_tip": sh.guidewire_tip, "tip_px": truth.tip_px}
+
     def render_sample(self, seed: int = 999_983):
         """A frame of the tools as they are, rendered with its own noise seed (the twin's
         frame sequence is left untouched): for warming up perception."""
-        sh = self.shapes()
-        g, c = self.params.guidewire, self.params.catheter
-        img, _truth = self.renderer.render(sh.guidewire, sh.catheter, g.radius_mm, c.radius_mm,
-                                           roadmap=self.settings.roadmap,
-                                           noise=self.settings.noise, seed=seed,
-                                           bits=self.settings.bits)
-        return img
+        return self._draw(self.renderer, seed)[0]
 
     def source(self) -> "TwinSource":
         return TwinSource(self)
+
+    def plane(self, carm) -> "TwinPlane":
+        """A second imaging plane of the twin, `carm` (see `render_plane`)."""
+        return TwinPlane(self, carm)
 
     def close(self) -> None:
         """Close the driver (it stops the simulated controller)."""
@@ -128,6 +145,25 @@ class TwinSource(FrameSource):
         frame = Frame(timestamp=self.twin.sim_time, image=image,
                       meta={"index": self.index, "truth": truth, "source": "sim",
                             "arrival": time.monotonic()})
+        self.index += 1
+        return frame
+
+
+class TwinPlane(FrameSource):
+    """Frame source over another imaging plane of the twin (a biplane's second plane): a
+    read renders the tools as they are now, seen by `carm`, on the twin's clock unchanged."""
+
+    spec = "sim-plane"
+    live = True
+
+    def __init__(self, twin: DigitalTwin, carm):
+        self.twin, self.carm = twin, carm
+        self.index = 0
+
+    def read(self, timeout_s: float = 1.0) -> Frame:
+        image, truth = self.twin.render_plane(self.carm)
+        frame = Frame(timestamp=self.twin.sim_time, image=image,
+                      meta={"index": self.index, "truth": truth, "source": self.spec})
         self.index += 1
         return frame
 
