@@ -133,8 +133,8 @@ def replay_cmd(
 def bench_loop_cmd(
     seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
     first_seed: int = typer.Option(0, "--first-seed", min=0,
-                                   help="The first seed (0-5 tuned, 6-173 used; "
-                                        "held out: 174 on)."),
+                                   help="The first seed (0-5 tuned, 6-179 used; "
+                                        "held out: 180 on)."),
     anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies",
                                   help="Comma-separated phantoms or mesh paths (a mesh "
                                        "takes MESH.mrk.json beside it)."),
@@ -149,7 +149,9 @@ def bench_loop_cmd(
                                    "loop without turning onto the planned wall), "
                                    "closed-wire-led (wire-led retries once a roll search "
                                    "is spent), closed-one-plane (the twin without its "
-                                   "biplane's second plane), open-steered, open-paper."),
+                                   "biplane's second plane), closed-biplane (every tip "
+                                   "triangulated from both planes), open-steered, "
+                                   "open-paper."),
 ) -> None:
     """Closed loop vs open loop (the paper's way) on the digital twin with realistic losses
     and a 1-2 mm registration error: success, time, tracking error, corrections, latency."""
