@@ -103,11 +103,7 @@ class DigitalTwin:
         """(image, truth dict) of the current tool shapes seen by another imaging plane
         `carm` (a biplane's second plane: the twin's clock and its main plane's frame
         sequence are left untouched)."""
-        if carm not in self._planes:
-            from navigator.imaging.render import FluoroRenderer
-
-            self._planes[carm] = [FluoroRenderer(self._anatomy, carm), 0]
-        plane = self._planes[carm]
+        plane = self._plane(carm)
         img, truth, sh = self._draw(plane[0], self.settings.seed * 100_003 + 7_000_001 + plane[1])
         plane[1] += 1
         return img, {"guidewire_tip": sh.guidewire_tip, "tip_px": truth.tip_px}
@@ -121,8 +117,18 @@ class DigitalTwin:
         return TwinSource(self)
 
     def plane(self, carm) -> "TwinPlane":
-        """A second imaging plane of the twin, `carm` (see `render_plane`)."""
+        """A second imaging plane of the twin, `carm` (see `render_plane`); its static
+        image (the lumen's path lengths, about 60 ms) is built now, not in the loop."""
+        self._plane(carm)[0].scene(self.settings.roadmap)
         return TwinPlane(self, carm)
+
+    def _plane(self, carm) -> list:
+        """[FluoroRenderer, frames rendered] of the imaging plane `carm`."""
+        if carm not in self._planes:
+            from navigator.imaging.render import FluoroRenderer
+
+            self._planes[carm] = [FluoroRenderer(self._anatomy, carm), 0]
+        return self._planes[carm]
 
     def close(self) -> None:
         """Close the driver (it stops the simulated controller)."""
