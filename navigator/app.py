@@ -231,11 +231,13 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
         px_b = seen.get("tip_px_b")
         off_b = (None if px_b is None else
                  float(np.linalg.norm(np.asarray(px_b) - goal_px_b)) * mmpp_b)
-        out = {"found": seen["found"], "reason": seen["reason"], "plane_b_frame": seen.get(
-               "frame_index", -1), "tip_px_b": _list(px_b), "gap_mm": seen.get("gap_mm"),
-               "goal_radius_mm": radius, "plane_b_goal_offset_mm": off_b,
-               "verdict": "not_goal" if off_b is not None and off_b > radius + refuted_mm
-               else "unsure", "true_tip_mm": _list(truth)}
+        outside_disk_b = off_b is not None and off_b > radius + refuted_mm
+        out = {"found": seen["found"], "reason": seen["reason"],
+               "plane_b_frame": seen.get("frame_index", -1), "tip_px_b": _list(px_b),
+               "gap_mm": seen.get("gap_mm"), "goal_radius_mm": radius,
+               "plane_b_goal_offset_mm": off_b,
+               "verdict": "not_goal" if outside_disk_b else "unsure",
+               "true_tip_mm": _list(truth)}  # logged only: no decision reads it
         if not seen["found"]:
             return out
         d = float(np.linalg.norm(seen["tip_mm"] - c))

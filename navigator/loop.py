@@ -1012,8 +1012,10 @@ class NavigationLoop:
     def _refuted_here(self, obs: Observation) -> bool:
         """The second plane refuted a goal with the tip's image within refuted_mm of here."""
         at = self.state.refuted_px
-        return at is not None and float(np.linalg.norm(np.asarray(obs.tip_px, float) - at)
-                                        ) * self.mm_per_px <= self.limits.refuted_mm
+        if at is None:
+            return False
+        off_mm = float(np.linalg.norm(np.asarray(obs.tip_px, float) - at)) * self.mm_per_px
+        return off_mm <= self.limits.refuted_mm
 
     def _second_look(self, obs: Observation | None, why: str) -> dict:
         """The second plane's report (logged) on the tip seen in `obs` (None: in a fresh
