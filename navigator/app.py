@@ -16,7 +16,8 @@ from typing import Callable
 import numpy as np
 
 from navigator.errors import InputError
-from navigator.loop import LoopLimits, NavigationLoop, Outcome, node_points, second_plane_says
+from navigator.loop import (LoopLimits, NavigationLoop, Outcome, _floats, node_points,
+                            second_plane_says)
 from navigator.twin.rig import TwinSettings, truth_json
 
 OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm=math.inf,
@@ -233,24 +234,20 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
                  float(np.linalg.norm(np.asarray(px_b) - goal_px_b)) * mmpp_b)
         outside_disk_b = off_b is not None and off_b > radius + refuted_mm
         out = {"found": seen["found"], "reason": seen["reason"],
-               "plane_b_frame": seen.get("frame_index", -1), "tip_px_b": _list(px_b),
+               "plane_b_frame": seen.get("frame_index", -1), "tip_px_b": _floats(px_b),
                "gap_mm": seen.get("gap_mm"), "goal_radius_mm": radius,
                "plane_b_goal_offset_mm": off_b,
                "verdict": "not_goal" if outside_disk_b else "unsure",
-               "true_tip_mm": _list(truth)}  # logged only: no decision reads it
+               "true_tip_mm": _floats(truth)}  # logged only: no decision reads it
         if not seen["found"]:
             return out
         d = float(np.linalg.norm(seen["tip_mm"] - c))
         verdict = ("goal" if d <= max(1.0, radius - margin_mm) else
                    "not_goal" if d > radius + refuted_mm else "unsure")
-        return {**out, "verdict": verdict, "tip_mm": _list(seen["tip_mm"]),
+        return {**out, "verdict": verdict, "tip_mm": _floats(seen["tip_mm"]),
                 "goal_distance_mm": d}
 
     return second_view
-
-
-def _list(v) -> list[float] | None:
-    return None if v is None else [float(x) for x in np.ravel(v)]
 
 
 def in_detector(carm, px, margin_px: float) -> np.ndarray:

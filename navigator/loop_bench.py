@@ -46,14 +46,15 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     from navigator.loop import LoopLimits
     from navigator.recording import Recording
 
-    closed, rotation, changed, *config = MODES[mode]
+    closed, rotation, changed, *rest = MODES[mode]
+    config = rest[0] if rest else {}
     rec = Path(out) / run_dir_name(anatomy, target, seed, mode)
     limits = LoopLimits(**changed)
     limits = limits if max_steps is None else replace(limits, max_steps=max_steps)
     cfg = RunConfig(anatomy=anatomy, target=target, seed=seed, record=rec, closed_loop=closed,
                     rotation=rotation, registration_error_mm=registration_error_mm(seed),
                     limits=limits, image_every=10, replan_budget_s=None,
-                    replan_iterations=REPEATABLE_REPLAN_ITERATIONS, **(config or [{}])[0])
+                    replan_iterations=REPEATABLE_REPLAN_ITERATIONS, **config)
     row = {"anatomy": anatomy, "target": target.upper(), "seed": seed, "mode": mode}
     try:
         res = run_navigation(cfg)
