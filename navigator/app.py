@@ -65,6 +65,12 @@ class RunConfig:
     twin_biplane_tracking: bool = False    # every observed tip triangulated from both planes
                                            # (not only at the goal; `bench loop` mode
                                            # closed-biplane)
+    # A live biplane's second plane: its frame source (a --source SPEC), its calibration
+    # (a carm TOML in plane A's world: the shift centring plane A moves it too) and the
+    # landmark pixels picked in its first frame. None: one plane.
+    source_b: str | None = None
+    calibration_b: Path | None = None
+    landmarks_b: Path | None = None
 
     def check(self) -> None:
         """Refuse, before any planning or motion, a run that cannot start (InputError)."""
@@ -73,6 +79,15 @@ class RunConfig:
         if self.source != "sim" and self.landmarks is None:
             raise InputError("a live run needs --landmarks FILE with the landmark pixels "
                              "of the first frame (JSON {label: [u, v]})")
+        if self.source_b is not None:
+            if self.source == "sim" or self.source_b == "sim":
+                raise InputError("--source-b is a live biplane's second plane; the twin has "
+                                 "its own (twin_plane_b_deg)")
+            missing = [opt for opt, v in (("--calibration-b FILE", self.calibration_b),
+                                          ("--landmarks-b FILE", self.landmarks_b)) if v is None]
+            if missing:
+                raise InputError(f"--source-b needs {' and '.join(missing)}: plane B's C-arm "
+                                 "calibration and the landmark pixels of its first frame")
 
 
 @dataclass
@@ -173,6 +188,38 @@ def simulated_biplane_registration(anatomy, carm_a, carm_b, error_mm: float, see
                             carm_a.project(P), carm_b.project(P), labels=labels)
 
 
+def second_plane(cfg: RunConfig, anatomy, carm, twin, shift, pixels: dict):
+    """The biplane's second plane (`perception.SecondView`, its `session` record set), or
+    None: the twin's (closed loop, twin_plane_b_deg) or a live one (cfg.source_b; its
+    calibration moved by `shift` (3,) mm, the table shift that centred plane A `carm`; the
+    biplane registration from plane A's landmark `pixels` and plane B's)."""
+    from navigator.perception import SecondView
+
+    if not cfg.closed_loop:  # the paper's open loop looks at nothing
+        return None
+    if twin is not None and cfg.twin_plane_b_deg is not None:
+        plane_b = carm.with_view(*map(float, cfg.twin_plane_b_deg))
+        biplane = simulated_biplane_registration(anatomy, carm, plane_b,
+                                                 cfg.registration_error_mm, cfg.seed)
+        view, extra = SecondView(twin.plane(plane_b), carm, plane_b, biplane), {}
+    elif twin is None and cfg.source_b is not None:
+        from navigator.imaging.carm import load_carm
+        from navigator.imaging.sources import open_source
+        from navigator.registration import read_landmark_pixels, register_biplane_from_pixels
+
+        b = load_carm(cfg.calibration_b)
+        plane_b = replace(b, isocentre_mm=tuple(float(x) for x in np.add(b.isocentre_mm, shift)))
+        pixels_b = read_landmark_pixels(cfg.landmarks_b)
+        biplane = register_biplane_from_pixels(carm, plane_b, anatomy, pixels, pixels_b)
+        view = SecondView(open_source(cfg.source_b), carm, plane_b, biplane)
+        extra = {"source": cfg.source_b,
+                 "landmark_pixels": {k: list(map(float, v)) for k, v in pixels_b.items()}}
+    else:
+        return None
+    view.session = {"carm": plane_b.to_dict(), "registration": biplane.to_dict(), **extra}
+    return view
+
+
 def goal_sphere(anatomy, target: str) -> tuple[np.ndarray, float]:
     """((3,) mm, mm): the target's goal region as `navigator.anatomy.regions` defines it
     around a one-point landmark (its distal point): the ball of radius d_wall + the local
@@ -221,13 +268,14 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
     `margin_mm`, "not_goal" more than `refuted_mm` outside it, else "unsure". Planes that
     disagree (their rays pass apart) still refute a goal whose projection, a disk in plane
     B, the tip's image there lies `refuted_mm` outside (a point in a ball projects into
-    its disk in every view)."""
+    its disk in every view). The report carries the goal's centre ("goal_mm") and radius
+    for the loop's correction towards it (`navigator.loop.goal_lag_correction_mm`)."""
     c, radius = goal_sphere(anatomy, target)
     goal_px_b = view.registration.project(view.carm_b, c[None])[0]
     mmpp_b = float(view.carm_b.mm_per_px_at_isocentre)
 
     def second_view(obs) -> dict:
-        seen = view.look(obs.tip_px, obs.tip_mm)
+        seen = view.look(obs.tip_px, obs.tip_mm, at=obs.timestamp)
         truth = (seen.get("truth") or {}).get("guidewire_tip")
         px_b = seen.get("tip_px_b")
         off_b = (None if px_b is None else
@@ -236,7 +284,7 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
         out = {"found": seen["found"], "reason": seen["reason"],
                "plane_b_frame": seen.get("frame_index", -1), "tip_px_b": _floats(px_b),
                "gap_mm": seen.get("gap_mm"), "goal_radius_mm": radius,
-               "plane_b_goal_offset_mm": off_b,
+               "plane_b_goal_offset_mm": off_b, "goal_mm": _floats(c),
                "verdict": "not_goal" if outside_disk_b else "unsure",
                "true_tip_mm": _floats(truth)}  # logged only: no decision reads it
         if not seen["found"]:
@@ -797,7 +845,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
     plan0 = first_plan(anatomy, cfg.target, cfg.seed, carm)
     if not plan0.success:
         raise InputError(f"no plan to {cfg.target}: {plan0.reason}")
-    carm = carm.centred_on(route_view_points(anatomy, plan0, cfg.target))
+    carm_uncentred, carm = carm, carm.centred_on(route_view_points(anatomy, plan0, cfg.target))
     twin = None
     sim = cfg.source == "sim"
     if sim:
@@ -818,7 +866,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         source = open_source(cfg.source)
         zero_bend = load_twin_params("perfect").zero_bend_direction
     exec_plan = execution_plan(plan0, cfg.rotation, zero_bend, anatomy)
-    writer = logger = sinks = None
+    writer = logger = sinks = view_b = None
     loop_ref: list = []
     try:
         robot.connect()
@@ -855,19 +903,14 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                                 clock=clock)
         warm_up_perception(carm, [twin.render_sample()] if twin is not None else [])
         second_view = None
-        if twin is not None and cfg.twin_plane_b_deg is not None and cfg.closed_loop:
-            from navigator.perception import SecondView
-
-            plane_b = carm.with_view(*map(float, cfg.twin_plane_b_deg))
-            biplane = simulated_biplane_registration(anatomy, carm, plane_b,
-                                                     cfg.registration_error_mm, cfg.seed)
-            view_b = SecondView(twin.plane(plane_b), carm, plane_b, biplane)
+        view_b = second_plane(cfg, anatomy, carm, twin, shift=np.subtract(
+            carm.isocentre_mm, carm_uncentred.isocentre_mm), pixels=pixels)
+        if view_b is not None:
             second_view = second_view_checker(anatomy, cfg.target, view_b)
             if cfg.twin_biplane_tracking:
                 perception.plane_b = view_b
             if writer is not None:
-                writer.update_session({"plane_b": {"carm": plane_b.to_dict(),
-                                                   "registration": biplane.to_dict()}})
+                writer.update_session({"plane_b": view_b.session})
 
         def in_view(p) -> bool:  # the loop must see the tip along the whole new route
             return route_in_view(carm, registration, [n.point for n in p.nodes])
@@ -922,6 +965,8 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                 robot.close()
         finally:
             source.close()
+            if view_b is not None:
+                view_b.source.close()
 
 
 def _config_dict(cfg: RunConfig) -> dict:

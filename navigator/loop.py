@@ -201,6 +201,11 @@ class LoopLimits:
                                    # the steps run out)
     refuted_mm: float = 2.0        # a goal the second plane refuted is not claimed again
                                    # while the tip's image stays this close to where it was
+    goal_lag_min_mm: float = 1.0   # a tip the second plane triangulates short of (or past)
+                                   # the goal's centre by more than this along the route's
+                                   # end, and not inside the goal by its margin, is moved
+                                   # that way (`goal_lag_correction_mm`) instead of being
+                                   # claimed or left
 
     def __post_init__(self) -> None:
         if not 0 < self.correct_mm <= self.replan_mm <= self.max_deviation_mm:
@@ -728,6 +733,72 @@ def second_plane_says(seen: dict) -> str:
     return f"second plane: {seen['verdict']}{where}{why}"
 
 
+ROUTE_END_MM = 10.0  # the route's end direction: over its last this many mm
+
+
+def route_end_direction(route_mm: np.ndarray, back_mm: float = ROUTE_END_MM):
+    """(3,) unit direction of the route (N,3) mm over its last `back_mm` (the whole route
+    when shorter); None without length."""
+    P = np.asarray(route_mm, float)
+    seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    behind = np.cumsum(seg[::-1])  # length from the end back to each earlier point
+    i = len(P) - 2 - int(np.searchsorted(behind, back_mm)) if len(seg) else -1
+    d = P[-1] - P[max(i, 0)]
+    n = float(np.linalg.norm(d))
+    return d / n if n > 1e-9 else None
+
+
+def goal_lag_correction_mm(seen: dict, route_mm: np.ndarray,
+                           limits: LoopLimits) -> tuple[float, float]:
+    """(insertion change mm, lag mm): how far the tip the second plane triangulated
+    (seen["tip_mm"] (3,)) lies behind the goal's centre (seen["goal_mm"] (3,)) along the
+    route's end (`route_end_direction`, route_mm (N,3) mm; +: short, -: past), and the
+    correction_gain part of it to insert (at most max_correction_mm). 0 within
+    goal_lag_min_mm, for a tip more than the goal's radius (seen["goal_radius_mm"]) off the
+    line through the goal's centre along the route's end (another vessel: insertion does
+    not bring it there), inside the goal by its margin, or none triangulated."""
+    tip, goal = seen.get("tip_mm"), seen.get("goal_mm")
+    u = route_end_direction(route_mm)
+    if tip is None or goal is None or u is None or seen.get("verdict") == "goal":
+        return 0.0, float("nan")
+    to_goal = np.asarray(goal, float) - np.asarray(tip, float)
+    lag = float(np.dot(to_goal, u))
+    beside = float(np.linalg.norm(to_goal - lag * u))
+    if abs(lag) <= limits.goal_lag_min_mm or not beside <= seen.get("goal_radius_mm", 0.0):
+        return 0.0, lag
+    push = limits.correction_gain * lag
+    return float(np.clip(push, -limits.max_correction_mm, limits.max_correction_mm)), lag
+
+
+def goal_lag_correction(seen: dict, k: int, why: str, route_mm: np.ndarray,
+                        limits: LoopLimits) -> Decision | None:
+    """A correction by `goal_lag_correction_mm` on the second plane's report `seen`; None
+    where there is nothing to correct."""
+    push, lag = goal_lag_correction_mm(seen, route_mm, limits)
+    if not push:
+        return None
+    move = "push the wire on" if push > 0 else "pull the wire back"
+    return Decision("correct", k, f"{why}; {second_plane_says(seen)}, {abs(lag):.1f} mm "
+                    f"{'short of' if lag > 0 else 'past'} it along the route: {move} "
+                    f"{abs(push):.2f} mm", shortfall_mm=push, lag_mm=lag)
+
+
+def second_plane_decision(dec: Decision, seen: dict, route_mm: np.ndarray,
+                          limits: LoopLimits) -> Decision | None:
+    """The decision on a goal the main plane claims (`dec`) once the second plane has
+    looked (`seen`; {}: no look): a correction towards the goal's centre where the
+    triangulated tip lies short of or past it (`goal_lag_correction`), else the goal kept;
+    None where the second plane refutes it (decide again, no goal there)."""
+    if not seen:
+        return dec
+    moved = goal_lag_correction(seen, dec.step, dec.reason, route_mm, limits)
+    if moved is not None:
+        return moved
+    if seen.get("verdict") == "not_goal":
+        return None
+    return replace(dec, reason=f"{dec.reason}; {second_plane_says(seen)}")
+
+
 def decide_blind(k: int, blind_steps: int, limits: LoopLimits) -> Decision:
     """The decision after a step whose tip cannot be observed (its node outside the view or
     the wire inside the catheter): open loop, for at most max_blind_steps steps in a row."""
@@ -800,6 +871,9 @@ class NavigationLoop:
     observation: its "verdict" ("goal", "not_goal" or "unsure") and what it was taken from.
     A goal the main plane sees is claimed unless the second plane refutes it; when the
     steps run out, the second plane is asked whether the tip is at the goal after all.
+    Where its triangulated tip ("tip_mm") lies short of or past the goal's centre
+    ("goal_mm") along the route, the wire is moved that way first
+    (`goal_lag_correction_mm`).
     """
 
     def __init__(self, robot, observer: Observer, plan, project: Callable,
@@ -984,12 +1058,12 @@ class NavigationLoop:
             wrong = (wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
                                             self.radii, lim) if obs.found else float("nan"))
             dec = self._decide(obs, k, now, at_goal and not refuted, wrong)
-            seen = self._second_look(obs, "confirm") if dec.kind == "goal" else {}
-            if seen.get("verdict") == "not_goal":
-                st.refuted_px, refuted = np.asarray(obs.tip_px, float), True
-                dec = self._decide(obs, k, now, False, wrong)
-            elif seen:
-                dec = replace(dec, reason=f"{dec.reason}; {second_plane_says(seen)}")
+            if dec.kind == "goal":
+                seen = self._second_look(obs, "confirm")
+                dec = second_plane_decision(dec, seen, self.points, lim)
+                if dec is None:
+                    st.refuted_px, refuted = np.asarray(obs.tip_px, float), True
+                    dec = self._decide(obs, k, now, False, wrong)
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
                        tip_px=_floats(obs.tip_px),
@@ -1030,7 +1104,22 @@ class NavigationLoop:
                                                         "reason": "tip not seen"}
         self._emit("second_view", why=why, frame_index=obs.frame_index,
                    tip_px=_floats(obs.tip_px), **seen)
-        return seen
+        return {**seen, "frame_index": obs.frame_index}
+
+    def _end_correction(self, seen: dict, why: str) -> bool:
+        """With the steps run out: the last step sent again, corrected towards the goal by
+        the second plane's look (`goal_lag_correction`); False where it gives no correction."""
+        st = self.state
+        dec = goal_lag_correction(seen, len(self.points) - 1, why, self.points, self.limits)
+        if dec is None:
+            return False
+        self.decisions.append(dec.to_dict())
+        self._emit("decision", decision=dec.to_dict(), frame_index=seen["frame_index"],
+                   end_look=True, state=self._counters())
+        st.step = len(self.steps) - 1
+        st.corrections += 1
+        st.insertion_offset_mm += dec.shortfall_mm
+        return True
 
     def _execute(self) -> tuple[str, str]:
         st, lim = self.state, self.limits
@@ -1042,7 +1131,10 @@ class NavigationLoop:
                 seen = self._second_look(None, "end")
                 if seen.get("verdict") == "goal":
                     return GOAL, f"{why}; {second_plane_says(seen)}"
-                return STEPS_EXHAUSTED, f"{why} without reaching the goal"
+                if st.commands >= lim.max_steps or not self._end_correction(seen, why):
+                    return STEPS_EXHAUSTED, f"{why} without reaching the goal"
+                arrival = None
+                continue
             k = st.step + 1  # node the step should bring the tip to
             axes = target_axes(self.steps[st.step], st)
             if (over := self._overfeed_mm(axes)) > lim.max_overfeed_mm:

@@ -70,7 +70,12 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
                                   "latency_over_budget",
                                   "true_tip_error_mm_max", "steps", "frames")})
     row["stage_ms"] = s["stage_ms"]
-    looks = [e for e in Recording.open(rec).events() if e.get("type") == "second_view"]
+    events = list(Recording.open(rec).events())
+    looks = [e for e in events if e.get("type") == "second_view"]
+    row["second_looks"] = [[e["why"], e["verdict"], e.get("goal_distance_mm")] for e in looks]
+    row["second_plane_corrections"] = sum(
+        e.get("type") == "decision" and "second plane" in e["decision"]["reason"]
+        and e["decision"]["kind"] == "correct" for e in events)
     row["second_plane_refuted"] = sum(e["verdict"] == "not_goal" and e["why"] == "confirm"
                                       for e in looks)
     row["second_plane_goal_at_end"] = sum(e["verdict"] == "goal" and e["why"] == "end"
@@ -157,6 +162,7 @@ def _agg(rows: list[dict]) -> dict:
                                          for r in rows),
             "second_plane_refuted": stat("second_plane_refuted", sum),
             "second_plane_goal_at_end": stat("second_plane_goal_at_end", sum),
+            "second_plane_corrections": stat("second_plane_corrections", sum),
             "time_to_target_s_mean": (round(float(np.mean([r["duration_s"] for r in ok])), 2)
                                       if ok else None),
             "tracking_error_mm_max": stat("tracking_error_mm_max", max),

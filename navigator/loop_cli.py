@@ -41,6 +41,9 @@ def run_cmd(
     rotation: str = typer.Option("steered", "--rotation", help="steered (catheter backs the wire, roll searched by observation) or paper (the faithful IK of eq. wire_rotation)."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Hold after this many commands."),
     one_plane: bool = typer.Option(False, "--one-plane", help="The twin without its biplane's second plane (RAO 45), which otherwise confirms a goal and looks when the steps run out."),
+    source_b: Optional[str] = typer.Option(None, "--source-b", help="A live biplane's second plane (a --source SPEC): it confirms a goal, looks when the steps run out, and steers the last millimetres."),
+    calibration_b: Optional[Path] = typer.Option(None, "--calibration-b", help="Plane B's C-arm calibration TOML ([carm], in plane A's world)."),
+    landmarks_b: Optional[Path] = typer.Option(None, "--landmarks-b", help="Landmark pixels JSON of plane B's first frame (2+ also in --landmarks)."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Navigate to a target: plan, register, then command, observe and correct until the goal."""
@@ -53,7 +56,8 @@ def run_cmd(
         raise InputError("give either --rrd FILE or --connect ADDR, not both")
     cfg = RunConfig(anatomy=anatomy, faces=faces, target=target, source=source, robot=robot,
                     record=record, rrd=rrd, connect=connect, landmarks=landmarks, seed=seed,
-                    twin=TwinSettings(losses=twin), closed_loop=not open_loop, rotation=rotation)
+                    twin=TwinSettings(losses=twin), closed_loop=not open_loop, rotation=rotation,
+                    source_b=source_b, calibration_b=calibration_b, landmarks_b=landmarks_b)
     if one_plane:
         cfg = replace(cfg, twin_plane_b_deg=None)
     if max_steps is not None:

@@ -7,6 +7,7 @@ recording and the rerun log).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -153,23 +154,39 @@ MAX_RAY_GAP_MM = 3.0  # the two planes' rays of one tip pass closer than this (r
                       # error, segmentation): further apart, the planes see different points
 
 
+MAX_SYNC_READS = 1000  # frames of the second plane read to catch up with the main plane's
+
+
 class SecondView:
     """A biplane's second plane: the tip seen there and triangulated with the main plane.
 
     source: the second plane's FrameSource; carm_a / carm_b: the main / second plane's
-    calibration; registration: anatomy -> C-arm world, shared by both planes (one rig)."""
+    calibration; registration: anatomy -> C-arm world, shared by both planes (one rig).
+    session: what a recording keeps of the plane (its maker fills it in)."""
 
     def __init__(self, source, carm_a, carm_b, registration,
                  max_gap_mm: float = MAX_RAY_GAP_MM):
         self.source, self.carm_a, self.carm_b = source, carm_a, carm_b
         self.registration, self.max_gap_mm = registration, max_gap_mm
+        self.session: dict = {}
 
-    def look(self, tip_px, tip_mm=None) -> dict:
+    def look(self, tip_px, tip_mm=None, at: float = -math.inf) -> dict:
         """The tip seen at `tip_px` (2,) px in the main plane (back-projected to `tip_mm`
         (3,) mm, the second plane's prior), triangulated with the second plane's next
-        frame: {"found", "reason", "tip_mm" (3,) anatomy mm, "tip_px_b" (2,) px, "gap_mm",
-        "frame_index", "truth"}."""
-        return self.judge(self.source.read(), tip_px, tip_mm)
+        frame no older than `at` (s: the main plane's frame time; the planes' sources on
+        one clock, or files recorded together): {"found", "reason", "tip_mm" (3,) anatomy
+        mm, "tip_px_b" (2,) px, "gap_mm", "frame_index", "truth"}."""
+        from navigator.imaging.sources import SourceEvent
+
+        item = self.source.read()
+        for _ in range(MAX_SYNC_READS):
+            if isinstance(item, SourceEvent) or item.timestamp >= at:
+                break
+            item = self.source.read()
+        else:
+            return {"found": False, "reason": f"second plane: {MAX_SYNC_READS} frames read, "
+                                              f"all older than the main plane's ({at:.3f} s)"}
+        return self.judge(item, tip_px, tip_mm)
 
     def judge(self, item, tip_px, tip_mm=None) -> dict:
         """`look` on a frame (or SourceEvent) of the second plane read already."""

@@ -264,6 +264,32 @@ def register_from_pixels(carm: CArm, anatomy: Anatomy, pixels: dict[str, np.ndar
     return register_landmarks(carm, pts, px, labels, method)
 
 
+BIPLANE_MAX_RMS_MM = 5.0  # a biplane fit this far off its landmark pixels (RMS, mm at the
+                         # isocentre) has a plane's calibration or picks wrong (picks 1.5 mm
+                         # off fit to 1-2 mm)
+
+
+def register_biplane_from_pixels(carm_a: CArm, carm_b: CArm, anatomy: Anatomy,
+                                 pixels_a: dict[str, np.ndarray],
+                                 pixels_b: dict[str, np.ndarray]) -> Registration:
+    """`register_biplane` from {landmark spec: pixel (2,)} of each plane, on the landmarks
+    picked in both (2+ needed)."""
+    labels = tuple(lab for lab in pixels_a if lab in pixels_b)
+    if len(labels) < 2:
+        only_a, only_b = sorted(set(pixels_a) - set(pixels_b)), sorted(set(pixels_b) - set(pixels_a))
+        raise InputError(f"a biplane registration needs 2+ landmarks picked in both planes; "
+                         f"both have {list(labels)}, only plane A {only_a}, only plane B {only_b}")
+    pts = np.array([landmark_point(anatomy, lab) for lab in labels])
+    reg = register_biplane(carm_a, carm_b, pts, np.array([pixels_a[lab] for lab in labels]),
+                           np.array([pixels_b[lab] for lab in labels]), labels=labels)
+    if not reg.rms_mm <= BIPLANE_MAX_RMS_MM:
+        worst = labels[int(np.argmax(reg.residuals_mm)) % len(labels)]
+        raise InputError(f"the planes' landmark pixels disagree: RMS residual {reg.rms_mm:.1f} mm "
+                         f"(limit {BIPLANE_MAX_RMS_MM:g} mm; worst {worst!r}): check plane B's "
+                         "calibration (its view angles, isocentre) and both planes' picks")
+    return reg
+
+
 # ---------------------------------------------------------------------------------------
 class WallRayCaster:
     """All wall crossings of rays with an anatomy's mesh (trimesh, embree when present)."""

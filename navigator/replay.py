@@ -10,13 +10,17 @@ import numpy as np
 
 from navigator.errors import InputError
 from navigator.loop import (
+    STEPS_EXHAUSTED,
+    Decision,
     LoopLimits,
     LoopState,
+    goal_lag_correction,
     decide,
     decide_blind,
     node_centres,
     node_points,
     node_radii_of,
+    second_plane_decision,
     wrong_branch_excess_mm,
 )
 
@@ -28,6 +32,7 @@ def _limits(session: dict) -> LoopLimits:
         raw.setdefault("wrong_branch_mm", math.inf)
         raw.setdefault("align_mm", math.inf)
         raw.setdefault("goal_stall_mm", math.inf)
+        raw.setdefault("goal_lag_min_mm", math.inf)
     return LoopLimits(**raw) if raw else LoopLimits()
 
 
@@ -74,6 +79,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
     by_frame: dict[int, list[dict]] = {}
     for ev in recorded:
         by_frame.setdefault(int(ev["frame_index"]), []).append(ev)
+    # a biplane's second plane: its frames are not recorded, its looks (the triangulated tip)
+    looks = {(int(ev["frame_index"]), ev["why"]): ev for ev in rec.events("second_view")}
     logger = RunLogger(rrd) if rrd is not None else None
     mmpp = float(carm.mm_per_px_at_isocentre)
     at_goal = goal_checker(anatomy, s.get("target", "RCCA"), registration, carm)
@@ -105,10 +112,15 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                                                          routes[0])
             k = min(k, len(pts) - 1)
             exp_px = np.asarray(ev.get("expected_px") or pts_px[k])
-            # a goal the biplane's second plane refuted (recorded: its frames are not) is none
+            look = looks.get((obs.frame_index, "confirm"), {})
+            # a goal the second plane refuted before, with the tip still there, is none
             goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px)
-                        and not ev.get("goal_refuted", False))
-            if ev.get("observable") is False:
+                        and not (ev.get("goal_refuted", False) and not look))
+            if ev.get("end_look"):  # the steps ran out: the second plane's look moved the wire
+                got = goal_lag_correction(looks.get((obs.frame_index, "end"), {}), k,
+                                        want["reason"].split(";")[0], pts, limits) or Decision(
+                    "hold", k, "no correction from the recorded look", stop=STEPS_EXHAUSTED)
+            elif ev.get("observable") is False:
                 got = decide_blind(k, state.blind_steps, limits)
             else:
                 now = obs.timestamp
@@ -119,9 +131,12 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                 r_k = float(ev.get("radius_mm", 0.0)) if radii is None else radii
                 wrong = (wrong_branch_excess_mm(obs.tip_mm, in_wrong_branch, pts, r_k, limits)
                          if obs.found else float("nan"))
-                got = decide(obs, exp_px, pts[k], pts, k, mmpp, limits, state, now,
-                             goal, k == len(pts) - 1, pts_px, r_k, wrong, contacts_px[k],
-                             contacts_px)
+                args = (obs, exp_px, pts[k], pts, k, mmpp, limits, state, now)
+                rest = (k == len(pts) - 1, pts_px, r_k, wrong, contacts_px[k], contacts_px)
+                got = decide(*args, goal, *rest)
+                if got.kind == "goal" and look:
+                    got = (second_plane_decision(got, look, pts, limits)
+                           or decide(*args, False, *rest))
             if got.kind == want["kind"]:
                 agree += 1
             else:

@@ -1,5 +1,8 @@
 """A biplane's second plane: triangulation, the two-plane registration, and the loop's use
-of it (a goal confirmed or refuted; a goal found when the steps run out)."""
+of it (a goal confirmed or refuted; a goal found when the steps run out; the wire moved
+by the triangulated tip's lag), on the twin and live (two frame sources)."""
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -136,6 +139,111 @@ def test_a_refuted_goal_is_not_asked_about_again_until_the_tip_has_moved():
     assert loop._refuted_here(near) and not loop._refuted_here(far)
 
 
+def test_the_goal_lag_correction_is_the_triangulated_tips_lag_along_the_routes_end():
+    """The lag is measured along the route's last 10 mm towards the goal's centre: short,
+    the wire goes on by correction_gain of it; past, it comes back; within goal_lag_min_mm,
+    further off the goal's line than its radius (6 mm), inside the goal by its margin
+    ("goal") or with no tip triangulated, nothing moves."""
+    route = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 20.0], [0.0, 10.0, 30.0], [0.0, 13.0, 34.0]])
+    u = L.route_end_direction(route)
+    assert u == pytest.approx(np.array([0.0, 13.0, 14.0]) / np.hypot(13.0, 14.0))
+    assert L.route_end_direction(route[:2]) == pytest.approx([0.0, 0.0, 1.0])
+    assert L.route_end_direction(route[[0, 0]]) is None
+    lim, goal = L.LoopLimits(), route[-1]
+
+    def correction(tip, verdict="unsure", **limits):
+        seen = {"verdict": verdict, "tip_mm": list(tip), "goal_mm": list(goal),
+                "goal_radius_mm": 6.0}
+        return L.goal_lag_correction_mm(seen, route, L.LoopLimits(**limits))
+
+    side = np.cross(u, [1.0, 0.0, 0.0])
+    push, lag = correction(goal - 5.0 * u + 3.0 * side)
+    assert lag == pytest.approx(5.0) and push == pytest.approx(lim.correction_gain * 5.0)
+    push, lag = correction(goal + 4.0 * u)
+    assert lag == pytest.approx(-4.0) and push == pytest.approx(-lim.correction_gain * 4.0)
+    assert correction(goal - 40.0 * u)[0] == lim.max_correction_mm
+    assert correction(goal - 0.8 * u + 5.0 * side) == (0.0, pytest.approx(0.8))
+    assert correction(goal - 5.0 * u + 6.5 * side) == (0.0, pytest.approx(5.0))
+    assert correction(goal - 5.0 * u, verdict="goal")[0] == 0.0
+    no_tip = {"verdict": "unsure", "goal_mm": list(goal)}
+    assert L.goal_lag_correction_mm(no_tip, route, lim)[0] == 0.0
+    assert correction(goal - 5.0 * u, goal_lag_min_mm=np.inf)[0] == 0.0
+
+
+class Reports:
+    """A scripted second plane that triangulates the tip: each look the next report."""
+
+    def __init__(self, *reports):
+        self.reports, self.looks = list(reports), []
+
+    def __call__(self, obs):
+        self.looks.append(obs.frame_index)
+        return self.reports.pop(0) if len(self.reports) > 1 else self.reports[0]
+
+
+def report(verdict, tip_z, goal_z=16.0):
+    """The straight test plan's route runs along +z to its goal at z = 16 mm."""
+    return {"verdict": verdict, "tip_mm": [0.0, 0.0, tip_z], "goal_mm": [0.0, 0.0, goal_z],
+            "goal_distance_mm": abs(goal_z - tip_z), "goal_radius_mm": 3.0}
+
+
+def test_a_goal_the_second_plane_puts_short_is_pushed_on_and_claimed_when_confirmed():
+    """The main plane claims the goal at the route's end (insertion 16 mm; its goal region
+    runs on along the beam); the second plane triangulates the tip 5 mm short of the goal's
+    centre: the wire goes on by 0.6 x 5 mm, and the goal is claimed when the second plane
+    confirms it. Every move is new."""
+    along_beam = lambda tip_mm, tip_px: tip_mm[2] >= 15.5  # noqa: E731
+    out, robot, events = run_with(Reports(report("unsure", 11.0), report("goal", 14.5)),
+                                  at_goal=along_beam)
+    assert out.stop == L.GOAL and not robot.held and "second plane: goal" in out.reason
+    inserted = [m[1].guidewire_insertion_mm for m in robot.moves]
+    assert inserted[-2:] == [16.0, pytest.approx(16.0 + 0.6 * 5.0)]
+    assert len({m[0] for m in robot.moves}) == len(robot.moves)
+    moved = [e for e in events if e["type"] == "decision" and "second plane" in
+             e["decision"]["reason"] and e["decision"]["kind"] == "correct"]
+    assert len(moved) == 1 and "push the wire on 3.00 mm" in moved[0]["decision"]["reason"]
+    assert [e["why"] for e in events if e["type"] == "second_view"] == ["confirm", "confirm"]
+
+
+def test_when_the_steps_run_out_the_second_plane_brings_back_a_tip_past_the_goal():
+    """The main plane never sees the goal; when the steps run out the second plane puts the
+    tip 6 mm past the goal's centre: the last step is sent again 0.6 x 6 mm shorter (a
+    decision marked end_look; the main plane's own corrections follow), then a look finds
+    the goal. With the commands used up, or
+    the tip beside the goal rather than past it, nothing more moves: the robot is held."""
+    never = lambda tip_mm, tip_px: False  # noqa: E731
+    out, robot, events = run_with(Reports(report("not_goal", 22.0), report("goal", 17.0)),
+                                  at_goal=never)
+    assert out.stop == L.GOAL and not robot.held
+    inserted = [m[1].guidewire_insertion_mm for m in robot.moves]
+    assert inserted[3:5] == [16.0, pytest.approx(16.0 - 0.6 * 6.0)]
+    end = [e for e in events if e.get("end_look")]
+    assert len(end) == 1 and end[0]["decision"]["shortfall_mm"] == pytest.approx(-3.6)
+    assert end[0]["frame_index"] == [e for e in events if e["type"] == "second_view"][0][
+        "frame_index"]
+    out, robot, _ = run_with(Reports(report("not_goal", 22.0)), at_goal=never, max_steps=4)
+    assert out.stop == L.STEPS_EXHAUSTED and robot.held and len(robot.moves) == 4
+    beside = {**report("not_goal", 16.0), "tip_mm": [9.0, 0.0, 16.0]}
+    out, robot, _ = run_with(Reports(beside), at_goal=never)
+    assert out.stop == L.STEPS_EXHAUSTED and robot.held and len(robot.moves) == 4
+
+
+def test_goal_lag_corrections_end_when_the_second_planes_looks_are_spent():
+    """A tip the pushes do not move (held by the wall): each look asks for more, until
+    max_second_looks; then the main plane's claim stands, as with no second plane."""
+    plane = Reports(report("unsure", 11.0))
+    clock, robot = Clock(), FakeRobot()
+    stuck = TipFollowsInsertion(robot, clock)
+    stuck.observe = lambda after, inner=stuck.observe: replace(  # the tip stays at z <= 16
+        inner(after), tip_px=np.array([0.0, min(robot.insertion, 16.0) / 0.5]),
+        tip_mm=np.array([0.0, 0.0, min(robot.insertion, 16.0)]))
+    loop = make_loop(robot, stuck, clock, max_second_looks=3)
+    loop.second_view = plane
+    out = loop.run()
+    assert out.stop == L.GOAL and len(plane.looks) == 3
+    assert robot.moves[-1][1].guidewire_insertion_mm == pytest.approx(16.0 + 3 * 3.0)
+
+
 class FakeView:
     """SecondView's interface with a scripted look; plane B a real calibration."""
 
@@ -158,7 +266,8 @@ def test_the_checker_judges_the_triangulated_tip_against_the_goal_ball(planes):
     side = np.cross(b.basis[2], [0.0, 0.0, 1.0])  # across plane B's image
 
     def verdict(**seen):
-        look = lambda px, mm: {"found": True, "reason": "", "gap_mm": 0.1, **seen}  # noqa: E731
+        def look(px, mm, at):
+            return {"found": True, "reason": "", "gap_mm": 0.1, **seen}
         return second_view_checker(classic, "RCCA", FakeView(b, reg, look))(obs)
 
     for d, want in ((r - GOAL_MARGIN_MM - 0.2, "goal"), (r, "unsure"),
@@ -256,3 +365,74 @@ def test_with_biplane_tracking_perception_gives_the_triangulated_tip(planes):
     assert np.linalg.norm(seen.tip_mm - tip) < 0.5
     # this wire runs up the aorta's middle; one plane's ray meets the tip's vessel at a wall
     assert np.linalg.norm(one.tip_mm - tip) > 5.0
+
+
+def test_a_live_biplane_on_files_confirms_the_goal_with_its_second_plane(tmp_path):
+    """--source images:A --source-b images:B (robot none), both planes' calibrations and
+    landmark pixels: the tools drawn with the wire's tip at the RCCA goal in both planes.
+    The main plane claims the goal, plane B's frame of the same time confirms it, the tip
+    triangulated at the drawn one; the session records plane B. A second plane without
+    its calibration, with a wrong one (view angle 30 deg off), or with fewer than 2
+    landmarks picked in both planes, is refused before anything moves."""
+    import json
+
+    import cv2
+
+    import navigator.app as app
+    from navigator.anatomy import load
+    from navigator.errors import InputError
+    from navigator.imaging.render import FluoroRenderer
+    from navigator.recording import Recording
+    from navigator.registration import landmark_point
+
+    anatomy = load("classic")
+    carm0 = load_carm()
+    plan0 = app.first_plan(anatomy, "rcca", 0, carm0)
+    carm = carm0.centred_on(app.route_view_points(anatomy, plan0, "rcca"))
+    carm_b = carm.with_view(-60.0, 0.0)
+    c, _r = app.goal_sphere(anatomy, "RCCA")
+    centres, _radii = app.lumen_centres(anatomy, np.array([n.point for n in plan0.nodes]))
+    wire = np.vstack([centres, c])
+    toml = tmp_path / "plane_b.toml"
+    toml.write_text("[carm]\n" + "\n".join(
+        f"{k} = {json.dumps(list(v) if isinstance(v, tuple) else v)}"
+        for k, v in carm0.with_view(-60.0, 0.0).to_dict().items()) + "\n")
+    labels = sorted(anatomy.landmarks)
+    pts = np.array([landmark_point(anatomy, lab) for lab in labels])
+    for name, rig in (("a", carm), ("b", carm_b)):
+        (tmp_path / name).mkdir()
+        for i in range(3):
+            img, _truth = FluoroRenderer(anatomy, rig).render(wire, wire[: len(wire) // 2],
+                                                              0.45, 1.0, seed=i)
+            cv2.imwrite(str(tmp_path / name / f"{i:03d}.png"), img)
+        px = dict(zip(labels, rig.project(pts).tolist()))
+        (tmp_path / f"{name}.json").write_text(json.dumps(px))
+    cfg = app.RunConfig(anatomy="classic", target="rcca", source=f"images:{tmp_path / 'a'}",
+                        robot="none", landmarks=tmp_path / "a.json",
+                        source_b=f"images:{tmp_path / 'b'}", calibration_b=toml,
+                        landmarks_b=tmp_path / "b.json", record=tmp_path / "rec")
+    res = app.run_navigation(cfg)
+    assert res.outcome.stop == L.GOAL and "second plane: goal" in res.outcome.reason
+    r = Recording.open(tmp_path / "rec")
+    look = [e for e in r.events() if e.get("type") == "second_view"][0]
+    assert look["why"] == "confirm" and look["plane_b_frame"] == 0
+    assert np.linalg.norm(np.subtract(look["tip_mm"], c)) < 2.0
+    b = r.session["plane_b"]
+    assert b["carm"]["primary_deg"] == -60.0 and b["carm"]["isocentre_mm"] == pytest.approx(
+        list(carm.isocentre_mm))
+    assert b["registration"]["method"] == "biplane" and b["source"].startswith("images:")
+    with pytest.raises(InputError, match="--calibration-b"):
+        app.run_navigation(replace(cfg, calibration_b=None))
+    toml.write_text(toml.read_text().replace("primary_deg = -60.0", "primary_deg = -30.0"))
+    with pytest.raises(InputError, match="landmark pixels disagree.*plane B's calibration"):
+        app.run_navigation(replace(cfg, record=None))
+    (tmp_path / "one.json").write_text(json.dumps({labels[0]: [500.0, 500.0]}))
+    with pytest.raises(InputError, match="2\\+ landmarks picked in both planes"):
+        app.run_navigation(replace(cfg, landmarks_b=tmp_path / "one.json", record=None))
+
+
+def test_the_shipped_plane_b_calibration_is_plane_a_turned_lateral():
+    from pathlib import Path
+
+    b = load_carm(Path(__file__).resolve().parents[1] / "calibration" / "carm_b.toml")
+    assert b == load_carm().with_view(90.0, 0.0)

@@ -88,6 +88,48 @@ def test_the_twins_second_plane_looks_when_the_steps_run_out_and_triangulates_th
     assert r.session["plane_b"]["carm"]["primary_deg"] == -45.0
 
 
+def test_the_second_plane_brings_a_tip_left_short_of_the_goal_on_and_replay_agrees(
+        tmp_path, monkeypatch):
+    """The classic RCCA plan cut 3 steps short: when its steps run out, the second plane
+    triangulates the tip short of the goal along the route and the last step is sent again
+    further (decisions marked end_look), each by 0.6 of the recorded triangulated lag;
+    the tip ends nearer the goal than the first look found it. Replay, which reads the
+    recorded looks (plane B's frames are not recorded), agrees on every decision."""
+    import navigator.app as app
+    from navigator.loop import goal_lag_correction_mm
+
+    whole = app.execution_plan
+
+    def cut(*args, **kwargs):
+        d = whole(*args, **kwargs)
+        d["nodes"], d["steps"] = d["nodes"][:-3], d["steps"][:-3]
+        return d
+
+    monkeypatch.setattr(app, "execution_plan", cut)
+    rec = tmp_path / "classic-rcca-cut"
+    cfg = RunConfig(anatomy="classic", target="rcca", record=rec, seed=0,
+                    twin=TwinSettings(losses="realistic", speedup=200.0),
+                    limits=replace(LoopLimits(), max_steps=120))
+    run_navigation(cfg)
+    r = Recording.open(rec)
+    events = r.events()
+    looks = {e["frame_index"]: e for e in events if e.get("type") == "second_view"}
+    ends = [e for e in events if e.get("end_look")]
+    assert ends, "the steps should run out short of the goal"
+    plans = {0: r.session["plan"], **{e["plan_id"]: e["plan"] for e in r.events("plan")}}
+    plan_of = {e["index"]: e.get("plan_id", 0) for e in r.events("frame")}
+    for e in ends:
+        look = looks[e["frame_index"]]
+        route = np.array([n["centre"] for n in plans[plan_of[e["frame_index"]]]["nodes"]])
+        assert look["why"] == "end" and look["verdict"] != "goal"
+        push, lag = goal_lag_correction_mm(look, route, LoopLimits())
+        assert lag > 1.0 and e["decision"]["shortfall_mm"] == pytest.approx(push)
+    found = [e for e in looks.values() if e.get("goal_distance_mm") is not None]
+    assert found[-1]["goal_distance_mm"] < found[0]["goal_distance_mm"]
+    rep = replay(rec)
+    assert rep["decisions"] > 0 and rep["differences"] == []
+
+
 def test_replay_reproduces_the_recorded_decisions(short_run):
     _res, rec = short_run
     aligns = [e for e in Recording.open(rec).events() if e.get("type") == "align"]
