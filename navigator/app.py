@@ -83,6 +83,9 @@ class RunConfig:
             if self.source == "sim" or self.source_b == "sim":
                 raise InputError("--source-b is a live biplane's second plane; the twin has "
                                  "its own (twin_plane_b_deg)")
+            if not self.closed_loop:
+                raise InputError("--source-b needs the closed loop: the open loop (the "
+                                 "paper's way) looks at nothing")
             missing = [opt for opt, v in (("--calibration-b FILE", self.calibration_b),
                                           ("--landmarks-b FILE", self.landmarks_b)) if v is None]
             if missing:

@@ -423,6 +423,8 @@ def test_a_live_biplane_on_files_confirms_the_goal_with_its_second_plane(tmp_pat
     assert b["registration"]["method"] == "biplane" and b["source"].startswith("images:")
     with pytest.raises(InputError, match="--calibration-b"):
         app.run_navigation(replace(cfg, calibration_b=None))
+    with pytest.raises(InputError, match="needs the closed loop"):
+        replace(cfg, closed_loop=False).check()
     toml.write_text(toml.read_text().replace("primary_deg = -60.0", "primary_deg = -30.0"))
     with pytest.raises(InputError, match="landmark pixels disagree.*plane B's calibration"):
         app.run_navigation(replace(cfg, record=None))
