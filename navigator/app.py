@@ -81,8 +81,8 @@ class RunConfig:
                              "of the first frame (JSON {label: [u, v]})")
         if self.source_b is not None:
             if self.source == "sim" or self.source_b == "sim":
-                raise InputError("--source-b is a live biplane's second plane; the twin has "
-                                 "its own (twin_plane_b_deg)")
+                raise InputError("--source-b is a live biplane's second plane; the twin "
+                                 "has its own (RAO 45; --one-plane turns it off)")
             if not self.closed_loop:
                 raise InputError("--source-b needs the closed loop: the open loop (the "
                                  "paper's way) looks at nothing")

@@ -14,9 +14,9 @@ from navigator.loop import (
     Decision,
     LoopLimits,
     LoopState,
-    goal_lag_correction,
     decide,
     decide_blind,
+    goal_lag_correction,
     node_centres,
     node_points,
     node_radii_of,
@@ -117,9 +117,10 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
             goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px)
                         and not (ev.get("goal_refuted", False) and not look))
             if ev.get("end_look"):  # the steps ran out: the second plane's look moved the wire
-                got = goal_lag_correction(looks.get((obs.frame_index, "end"), {}), k,
-                                        want["reason"].split(";")[0], pts, limits) or Decision(
-                    "hold", k, "no correction from the recorded look", stop=STEPS_EXHAUSTED)
+                end_look = looks.get((obs.frame_index, "end"), {})
+                got = (goal_lag_correction(end_look, k, want["reason"].split(";")[0], pts, limits)
+                       or Decision("hold", k, "no correction from the recorded look",
+                                   stop=STEPS_EXHAUSTED))
             elif ev.get("observable") is False:
                 got = decide_blind(k, state.blind_steps, limits)
             else:
