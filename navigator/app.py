@@ -16,8 +16,8 @@ from typing import Callable
 import numpy as np
 
 from navigator.errors import InputError
-from navigator.loop import (LoopLimits, NavigationLoop, Outcome, _floats, node_points,
-                            second_plane_says)
+from navigator.loop import (LoopLimits, NavigationLoop, Outcome, floats_or_none,
+                            node_points, second_plane_says)
 from navigator.twin.rig import TwinSettings, truth_json
 
 OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm=math.inf,
@@ -216,7 +216,7 @@ def second_plane(cfg: RunConfig, anatomy, carm, twin, shift, pixels: dict):
         biplane = register_biplane_from_pixels(carm, plane_b, anatomy, pixels, pixels_b)
         view = SecondView(open_source(cfg.source_b), carm, plane_b, biplane)
         extra = {"source": cfg.source_b,
-                 "landmark_pixels": {k: list(map(float, v)) for k, v in pixels_b.items()}}
+                 "landmark_pixels": {k: floats_or_none(v) for k, v in pixels_b.items()}}
     else:
         return None
     view.session = {"carm": plane_b.to_dict(), "registration": biplane.to_dict(), **extra}
@@ -285,17 +285,17 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
                  float(np.linalg.norm(np.asarray(px_b) - goal_px_b)) * mmpp_b)
         outside_disk_b = off_b is not None and off_b > radius + refuted_mm
         out = {"found": seen["found"], "reason": seen["reason"],
-               "plane_b_frame": seen.get("frame_index", -1), "tip_px_b": _floats(px_b),
+               "plane_b_frame": seen.get("frame_index", -1), "tip_px_b": floats_or_none(px_b),
                "gap_mm": seen.get("gap_mm"), "goal_radius_mm": radius,
-               "plane_b_goal_offset_mm": off_b, "goal_mm": _floats(c),
+               "plane_b_goal_offset_mm": off_b, "goal_mm": floats_or_none(c),
                "verdict": "not_goal" if outside_disk_b else "unsure",
-               "true_tip_mm": _floats(truth)}  # logged only: no decision reads it
+               "true_tip_mm": floats_or_none(truth)}  # logged only: no decision reads it
         if not seen["found"]:
             return out
         d = float(np.linalg.norm(seen["tip_mm"] - c))
         verdict = ("goal" if d <= max(1.0, radius - margin_mm) else
                    "not_goal" if d > radius + refuted_mm else "unsure")
-        return {**out, "verdict": verdict, "tip_mm": _floats(seen["tip_mm"]),
+        return {**out, "verdict": verdict, "tip_mm": floats_or_none(seen["tip_mm"]),
                 "goal_distance_mm": d}
 
     return second_view
@@ -885,7 +885,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
         session = {"anatomy": anatomy_reference(anatomy, cfg.anatomy, cfg.faces),
                    "target": cfg.target.upper(), "calibration": {"carm": carm.to_dict()},
                    "registration": registration.to_dict(),
-                   "landmark_pixels": {k: list(map(float, v)) for k, v in pixels.items()},
+                   "landmark_pixels": {k: floats_or_none(v) for k, v in pixels.items()},
                    "configuration": config, "plan": exec_plan}
         if cfg.record is not None:
             writer = RecordingWriter(cfg.record, session, anatomy=anatomy)

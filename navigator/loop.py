@@ -285,7 +285,7 @@ class LoopState:
     refuted_px: np.ndarray | None = None  # where the tip was when it refuted a goal (px)
 
 
-def _floats(v) -> list[float] | None:
+def floats_or_none(v) -> list[float] | None:
     """A vector as a JSON list of floats (None stays None)."""
     return None if v is None else [float(x) for x in v]
 
@@ -1019,7 +1019,7 @@ class NavigationLoop:
         obs = self.observer.observe(after=self.clock())
         on = self._on_route(obs) if obs.found else not obs.meta.get("at_border", False)
         self._emit("watch", frame_index=obs.frame_index, move_id=move_id, part=part,
-                   parts=parts, tip_px=_floats(obs.tip_px if obs.found else None),
+                   parts=parts, tip_px=floats_or_none(obs.tip_px if obs.found else None),
                    on_route=bool(on))
         return bool(on)
 
@@ -1066,8 +1066,8 @@ class NavigationLoop:
                     dec = self._decide(obs, k, now, False, wrong)
             self.decisions.append(dec.to_dict())
             self._emit("decision", decision=dec.to_dict(), frame_index=obs.frame_index,
-                       tip_px=_floats(obs.tip_px),
-                       tip_mm=_floats(obs.tip_mm),
+                       tip_px=floats_or_none(obs.tip_px),
+                       tip_mm=floats_or_none(obs.tip_mm),
                        expected_px=list(map(float, self.points_px[k])), state=self._counters(),
                        radius_mm=float(self.radii[k]), wrong_branch_mm=wrong,
                        goal_refuted=bool(refuted),
@@ -1103,7 +1103,7 @@ class NavigationLoop:
         seen = self.second_view(obs) if obs.found else {"verdict": "unsure",
                                                         "reason": "tip not seen"}
         self._emit("second_view", why=why, frame_index=obs.frame_index,
-                   tip_px=_floats(obs.tip_px), **seen)
+                   tip_px=floats_or_none(obs.tip_px), **seen)
         return {**seen, "frame_index": obs.frame_index}
 
     def _end_correction(self, seen: dict, why: str) -> bool:
@@ -1286,7 +1286,7 @@ class NavigationLoop:
                       f"plan{st.replans}-{event.replace('_', '-')}-c{st.commands}", None)
         seen = self.observer.observe(after=self.clock())
         self._emit(event, frame_index=seen.frame_index, catheter_insertion_mm=cath,
-                   tip_px=_floats(seen.tip_px if seen.found else None))
+                   tip_px=floats_or_none(seen.tip_px if seen.found else None))
 
     def _look(self, axes: dict) -> None:
         """The tip is hidden (a hook pointing along the beam looks like the catheter's end):
@@ -1322,7 +1322,7 @@ class NavigationLoop:
             tip = seen.tip_px if seen.found else None
             errors[off] = self._contact_error(tip, k)
             self._emit("align_check", frame_index=seen.frame_index, roll_offset_deg=off,
-                       tip_px=_floats(tip),
+                       tip_px=floats_or_none(tip),
                        contact_error_mm=errors[off])
         best = min(errors, key=lambda o: errors[o])
         if not errors[best] <= ALIGN_GAIN * errors[0.0]:  # no clear gain: keep the roll it had
@@ -1514,7 +1514,7 @@ class NavigationLoop:
         again = self.observer.observe(after=self.clock())
         self.fresh_arrival = again.arrival or None
         self._emit("look_again", frame_index=again.frame_index,
-                   tip_px=_floats(again.tip_px))
+                   tip_px=floats_or_none(again.tip_px))
         return again
 
     def _replan_from(self, obs: Observation, axes: dict, k: int) -> bool:

@@ -283,7 +283,7 @@ def register_biplane_from_pixels(carm_a: CArm, carm_b: CArm, anatomy: Anatomy,
     reg = register_biplane(carm_a, carm_b, pts, np.array([pixels_a[lab] for lab in labels]),
                            np.array([pixels_b[lab] for lab in labels]), labels=labels)
     if not reg.rms_mm <= BIPLANE_MAX_RMS_MM:
-        worst = labels[int(np.argmax(reg.residuals_mm)) % len(labels)]
+        worst = labels[int(np.argmax(reg.residuals_mm)) % len(labels)]  # A's, then B's
         raise InputError(f"the planes' landmark pixels disagree: RMS residual {reg.rms_mm:.1f} mm "
                          f"(limit {BIPLANE_MAX_RMS_MM:g} mm; worst {worst!r}): check plane B's "
                          "calibration (its view angles, isocentre) and both planes' picks")
