@@ -272,13 +272,15 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
     disagree (their rays pass apart) still refute a goal whose projection, a disk in plane
     B, the tip's image there lies `refuted_mm` outside (a point in a ball projects into
     its disk in every view). The report carries the goal's centre ("goal_mm") and radius
-    for the loop's correction towards it (`navigator.loop.goal_lag_correction_mm`)."""
+    for the loop's correction towards it (`navigator.loop.goal_lag_correction_mm`).
+    frame_b: plane B's frame to judge (replay: the recorded one) instead of its next."""
     c, radius = goal_sphere(anatomy, target)
     goal_px_b = view.registration.project(view.carm_b, c[None])[0]
     mmpp_b = float(view.carm_b.mm_per_px_at_isocentre)
 
-    def second_view(obs) -> dict:
-        seen = view.look(obs.tip_px, obs.tip_mm, at=obs.timestamp)
+    def second_view(obs, frame_b=None) -> dict:
+        seen = (view.look(obs.tip_px, obs.tip_mm, at=obs.timestamp) if frame_b is None
+                else view.judge(frame_b, obs.tip_px, obs.tip_mm))
         truth = (seen.get("truth") or {}).get("guidewire_tip")
         px_b = seen.get("tip_px_b")
         off_b = (None if px_b is None else
@@ -741,6 +743,19 @@ class _Sinks:
         if len(self.pending) >= MAX_PENDING:  # bounds what a crash (kill -9) can lose
             self.drain()
 
+    def frame_b(self, frame, det) -> None:
+        """A frame of the biplane's second plane judged at a look: recorded (`frames_b/`)
+        and logged (`fluoro_b`) at the next `drain`."""
+        self.later(self._log_frame_b, frame, det)
+
+    def _log_frame_b(self, frame, det) -> None:
+        if self.writer is not None:
+            self.writer.write_frame(int(frame.meta.get("index", -1)), frame.timestamp,
+                                    frame.image, plane="b")
+        if self.logger is not None:
+            self.logger.log_frame(frame.timestamp - self.t0, frame.image, detection=det,
+                                  plane="b")
+
     def later(self, fn: Callable, *args) -> None:
         """Queue recording/logging work for the next `drain` (kept in order)."""
         self.pending.append((fn, args))
@@ -834,7 +849,7 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
     from navigator.imaging.carm import load_carm
     from navigator.perception import Perception
     from navigator.recording import RecordingWriter, anatomy_reference
-    from navigator.viz import RunLogger
+    from navigator.viz import RunLogger, default_blueprint
 
     cfg.check()
     say = progress or (lambda msg: None)
@@ -881,19 +896,24 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
 
             pixels = read_landmark_pixels(cfg.landmarks)
             registration = register_from_pixels(carm, anatomy, pixels)
+        view_b = second_plane(cfg, anatomy, carm, twin, shift=np.subtract(
+            carm.isocentre_mm, carm_uncentred.isocentre_mm), pixels=pixels)
         config = _config_dict(cfg)
         session = {"anatomy": anatomy_reference(anatomy, cfg.anatomy, cfg.faces),
                    "target": cfg.target.upper(), "calibration": {"carm": carm.to_dict()},
                    "registration": registration.to_dict(),
                    "landmark_pixels": {k: floats_or_none(v) for k, v in pixels.items()},
                    "configuration": config, "plan": exec_plan}
+        if view_b is not None:
+            session["plane_b"] = view_b.session
         if cfg.record is not None:
             writer = RecordingWriter(cfg.record, session, anatomy=anatomy)
         rrd = cfg.rrd if cfg.rrd is not None else (
             writer.rrd_path if writer is not None else None)
         if rrd is not None or cfg.connect:
             logger = RunLogger(path=None if cfg.connect else rrd, connect_addr=cfg.connect,
-                               image_every=cfg.image_every)
+                               image_every=cfg.image_every,
+                               blueprint=default_blueprint(biplane=view_b is not None))
             logger.log_anatomy(anatomy)
             tree = plan0.tree
             logger.log_plan(node_points(exec_plan), [n["primitive"] for n in exec_plan["nodes"]],
@@ -906,14 +926,11 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                                 clock=clock)
         warm_up_perception(carm, [twin.render_sample()] if twin is not None else [])
         second_view = None
-        view_b = second_plane(cfg, anatomy, carm, twin, shift=np.subtract(
-            carm.isocentre_mm, carm_uncentred.isocentre_mm), pixels=pixels)
         if view_b is not None:
             second_view = second_view_checker(anatomy, cfg.target, view_b)
+            view_b.on_frame = sinks.frame_b
             if cfg.twin_biplane_tracking:
                 perception.plane_b = view_b
-            if writer is not None:
-                writer.update_session({"plane_b": view_b.session})
 
         def in_view(p) -> bool:  # the loop must see the tip along the whole new route
             return route_in_view(carm, registration, [n.point for n in p.nodes])

@@ -130,7 +130,18 @@ def replay_cmd(
         for d in rep["differences"]:
             typer.echo(f"  frame {d['frame_index']} step {d['step']}: recorded {d['recorded']} "
                        f"({d['recorded_reason']}) -> replayed {d['replayed']} ({d['replayed_reason']})")
-    if rep["differences"]:
+        b = rep["second_plane"]
+        if b["looks"]:
+            typer.echo(f"second plane: {b['looks']} looks, {b['rederived']} re-derived from "
+                       f"its recorded frames, {b['agree']} agree, {len(b['differences'])} differ")
+        for d in b["differences"]:
+            moved = "" if d["tip_moved_mm"] is None else f", tip moved {d['tip_moved_mm']:.2f} mm"
+            typer.echo(f"  frame {d['frame_index']} ({d['why']}, plane B frame "
+                       f"{d['plane_b_frame']}): recorded {d['recorded']} -> replayed "
+                       f"{d['replayed']}{moved}")
+        for msg in b["unread"]:
+            typer.echo(f"  warning: {msg}")
+    if rep["differences"] or rep["second_plane"]["differences"]:
         raise typer.Exit(1)
 
 

@@ -162,13 +162,15 @@ class SecondView:
 
     source: the second plane's FrameSource; carm_a / carm_b: the main / second plane's
     calibration; registration: anatomy -> C-arm world, shared by both planes (one rig).
-    session: what a recording keeps of the plane (its maker fills it in)."""
+    session: what a recording keeps of the plane (its maker fills it in); on_frame(frame,
+    detection): called with every frame judged (a recording keeps it)."""
 
     def __init__(self, source, carm_a, carm_b, registration,
                  max_gap_mm: float = MAX_RAY_GAP_MM):
         self.source, self.carm_a, self.carm_b = source, carm_a, carm_b
         self.registration, self.max_gap_mm = registration, max_gap_mm
         self.session: dict = {}
+        self.on_frame: Callable | None = None
 
     def look(self, tip_px, tip_mm=None, at: float = -math.inf) -> dict:
         """The tip seen at `tip_px` (2,) px in the main plane (back-projected to `tip_mm`
@@ -200,6 +202,8 @@ class SecondView:
                  self.registration.project(self.carm_b, np.asarray(tip_mm, float)[None])[0])
         det = segment_wire(item.image, float(self.carm_b.mm_per_px_at_isocentre),
                            prior_tip_px=prior)
+        if self.on_frame is not None:
+            self.on_frame(item, det)
         out = {"found": False, "frame_index": int(item.meta.get("index", -1)),
                "truth": item.meta.get("truth")}
         if not det.found:

@@ -7,6 +7,8 @@ Layout (format "navigator-recording", version 1)::
       events.jsonl        one JSON object per line, appended + flushed per line
       frames.jsonl        one line per frame whose PNG is complete: {"index", "t", "path", ...}
       frames/000000.png   lossless frames (8- or 16-bit grey or 8-bit BGR), one per frame
+      frames_b.jsonl      a biplane's second plane: one line per frame it judged (a look),
+      frames_b/000000.png   written like the main plane's (by plane B's own frame index)
       run.rrd             the rerun log of the run (written by navigator.viz.RunLogger)
       anatomy.npz         the exact mesh the run was made on (float64 vertices, faces, cap
                           flags, landmarks), written before session.json: replay and
@@ -56,6 +58,9 @@ SESSION_FILE = "session.json"
 EVENTS_FILE = "events.jsonl"
 FRAMES_INDEX = "frames.jsonl"
 FRAMES_DIR = "frames"
+FRAMES_B_INDEX = "frames_b.jsonl"
+FRAMES_B_DIR = "frames_b"
+PLANES = {"a": (FRAMES_DIR, FRAMES_INDEX), "b": (FRAMES_B_DIR, FRAMES_B_INDEX)}  # dir, index
 RRD_FILE = "run.rrd"
 ANATOMY_FILE = "anatomy.npz"
 FRAME_SUFFIXES = (".png", ".tif", ".tiff")
@@ -243,8 +248,8 @@ def recorded_anatomy(session: dict, directory: str | Path | None = None):
 
 
 # ----------------------------------------------------------------------------- frames I/O
-def frame_relpath(index: int) -> str:
-    return f"{FRAMES_DIR}/{index:06d}.png"
+def frame_relpath(index: int, plane: str = "a") -> str:
+    return f"{PLANES[plane][0]}/{index:06d}.png"
 
 
 def encode_png(image: np.ndarray, compression: int = 1) -> bytes:
@@ -345,7 +350,7 @@ class RecordingWriter:
             self.session.setdefault("anatomy", {})["file"] = write_anatomy(self.dir, anatomy)
         write_json_atomic(self.dir / SESSION_FILE, self.session)
         self._events = open(self.dir / EVENTS_FILE, "a", encoding="utf-8")
-        self._frames = open(self.dir / FRAMES_INDEX, "a", encoding="utf-8")
+        self._indexes = {"a": open(self.dir / FRAMES_INDEX, "a", encoding="utf-8")}
         self._queue: queue.Queue | None = None
         self._thread: threading.Thread | None = None
         if background:
@@ -355,14 +360,18 @@ class RecordingWriter:
 
     # -- frames
     def write_frame(self, index: int, timestamp: float, image: np.ndarray,
-                    meta: dict | None = None) -> str:
-        """Record one lossless frame; returns its path relative to the recording."""
+                    meta: dict | None = None, plane: str = "a") -> str:
+        """Record one lossless frame of imaging plane `plane` ("a": the main one, "b": a
+        biplane's second); returns its path relative to the recording."""
         self._check()
         img = np.asarray(image)
         if img.dtype not in (np.uint8, np.uint16):
             raise InputError(f"frame {index}: dtype {img.dtype}; recordings store uint8/uint16")
-        rel = frame_relpath(int(index))
-        job = (int(index), float(timestamp), np.array(img, copy=True), rel, meta)
+        if plane not in self._indexes:
+            (self.dir / PLANES[plane][0]).mkdir(exist_ok=True)
+            self._indexes[plane] = open(self.dir / PLANES[plane][1], "a", encoding="utf-8")
+        rel = frame_relpath(int(index), plane)
+        job = (int(index), float(timestamp), np.array(img, copy=True), rel, meta, plane)
         if self._queue is not None:
             self._queue.put(job)  # blocks when full: lossless beats dropping frames
         else:
@@ -370,7 +379,7 @@ class RecordingWriter:
         return rel
 
     def _write_job(self, job: tuple) -> None:
-        index, ts, img, rel, meta = job
+        index, ts, img, rel, meta, plane = job
         data = encode_png(img, self._png_compression)
         sync = self._fsync != "none"
         _write_bytes_atomic(self.dir / rel, data, fsync=sync)
@@ -379,11 +388,13 @@ class RecordingWriter:
         if meta:
             entry["meta"] = meta
         with self._lock:
-            self._frames.write(_dumps(entry) + "\n")
-            self._frames.flush()
-            self._n_frames += 1
+            index_file = self._indexes[plane]
+            index_file.write(_dumps(entry) + "\n")
+            index_file.flush()
+            if plane == "a":
+                self._n_frames += 1
             if sync:
-                os.fsync(self._frames.fileno())
+                os.fsync(index_file.fileno())
                 os.fsync(self._events.fileno())
 
     def _run(self) -> None:
@@ -446,12 +457,13 @@ class RecordingWriter:
             self._queue.put(None)
             self._thread.join()
         with self._lock:
-            for fh in (self._events, self._frames):
+            for fh in (self._events, *self._indexes.values()):
                 fh.flush()
                 if self._fsync != "none":
                     os.fsync(fh.fileno())
                 fh.close()
-        _fsync_dir(self.dir / FRAMES_DIR)
+        for plane in self._indexes:
+            _fsync_dir(self.dir / PLANES[plane][0])
         if self._error is not None:
             raise InputError(f"recording {self.dir}: a frame could not be written: {self._error}")
 
@@ -533,6 +545,11 @@ class Recording:
     def frame_entries(self) -> list[FrameEntry]:
         return list(self._frames)
 
+    def plane_b_frames(self) -> dict[int, FrameEntry]:
+        """A biplane's second plane: its frame index -> the frame recorded at a look."""
+        entries = _indexed_entries(self.dir, "b", read_jsonl(self.dir / FRAMES_B_INDEX), {})
+        return {fe.index: fe for fe in entries}
+
     def __len__(self) -> int:
         return len(self._frames)
 
@@ -554,19 +571,9 @@ def _frame_entries(d: Path, session: dict, events: list[dict]) -> list[FrameEntr
     """Frames from frames.jsonl; else the image files sorted by name (user folders)."""
     index = read_jsonl(d / FRAMES_INDEX)
     if index:
-        seen: dict[int, FrameEntry] = {}
-        for e in index:
-            p = d / e["path"]
-            if p.exists():
-                seen[int(e["index"])] = FrameEntry(int(e["index"]), float(e.get("t", 0.0)), p)
-        # a frame renamed into place just before a crash, whose index line never got written
         times = {int(e["index"]): float(e["t"]) for e in events
                  if e.get("kind", e.get("type")) == "frame" and "index" in e and "t" in e}
-        for p in (d / FRAMES_DIR).glob("[0-9]*.png"):
-            if p.stem.isdigit() and int(p.stem) not in seen:
-                k = int(p.stem)
-                seen[k] = FrameEntry(k, times.get(k, float("nan")), p)
-        return [seen[k] for k in sorted(seen)]
+        return _indexed_entries(d, "a", index, times)
     folder = d / FRAMES_DIR if (d / FRAMES_DIR).is_dir() else d
     files = sorted((p for p in folder.iterdir()
                     if p.suffix.lower() in FRAME_SUFFIXES and not p.name.startswith(".")),
@@ -585,6 +592,24 @@ def _frame_entries(d: Path, session: dict, events: list[dict]) -> list[FrameEntr
             idx, ts = i, (i / float(fps) if fps else float(i))
         out.append(FrameEntry(idx, ts, p))
     return out
+
+
+def _indexed_entries(d: Path, plane: str, index: list[dict],
+                     times: dict[int, float]) -> list[FrameEntry]:
+    """The frames of `plane` (PLANES) listed in `index` (its index file's lines), plus any
+    PNG renamed into place just before a crash whose index line never got written (its
+    time from `times`, index -> s, else NaN); sorted by index."""
+    folder = PLANES[plane][0]
+    seen: dict[int, FrameEntry] = {}
+    for e in index:
+        p = d / e["path"]
+        if p.exists():
+            seen[int(e["index"])] = FrameEntry(int(e["index"]), float(e.get("t", 0.0)), p)
+    for p in (d / folder).glob("[0-9]*.png"):
+        if p.stem.isdigit() and int(p.stem) not in seen:
+            k = int(p.stem)
+            seen[k] = FrameEntry(k, times.get(k, float("nan")), p)
+    return [seen[k] for k in sorted(seen)]
 
 
 # ----------------------------------------------------------------------------- frame source

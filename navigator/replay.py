@@ -48,13 +48,97 @@ def recorded_motion(frame) -> bool:
     return bool((frame.meta.get("event") or {}).get("after_motion", False))
 
 
+def recorded_registration(r: dict):
+    """The Registration of a recorded {"R", "t_mm"} (its `to_dict`)."""
+    from navigator.registration import Registration
+
+    return Registration(np.asarray(r["R"], float), np.asarray(r["t_mm"], float))
+
+
+LOOK_TIP_MM = 0.1  # a re-derived look whose triangulated tip moved further than this differs
+
+
+class RecordedPlaneB:
+    """A recording's biplane second plane: its looks ("second_view" events) by (main frame
+    index, why), each re-derived (`at`) from plane B's recorded frame (`frames_b/`) with
+    the tip perception finds again in the main plane; a look with no frame recorded (a
+    recording from before frames_b, or plane B gave none) or an unreadable one is taken as
+    recorded."""
+
+    def __init__(self, rec, anatomy, carm, target: str):
+        from navigator.app import second_view_checker
+        from navigator.imaging.carm import CArm
+        from navigator.perception import SecondView
+
+        self.looks = {(int(ev["frame_index"]), ev["why"]): ev for ev in rec.events("second_view")}
+        self.frames = rec.plane_b_frames()
+        self.checker, pb = None, rec.session.get("plane_b")
+        if pb and self.frames:
+            try:
+                view = SecondView(None, carm, CArm(**pb["carm"]), recorded_registration(
+                    pb["registration"]))
+            except (KeyError, TypeError, ValueError) as err:
+                raise InputError(f"{rec.dir}/session.json: plane_b needs 'carm' (the fields of "
+                                 f"calibration/carm.toml) and 'registration' ({err})") from None
+            self.checker = second_view_checker(anatomy, target, view)
+        self.rederived, self.agree = 0, 0
+        self.differences: list[dict] = []
+        self.unread: list[str] = []
+
+    def at(self, obs) -> None:
+        """Re-derive the looks taken at `obs`'s frame; they replace the recorded ones."""
+        for why in ("confirm", "end"):
+            ev = self.looks.get((obs.frame_index, why))
+            fe = None if ev is None else self.frames.get(int(ev.get("plane_b_frame", -1)))
+            if fe is None or self.checker is None:
+                continue
+            frame = self._frame(fe)
+            if frame is None:
+                continue
+            new = (self.checker(obs, frame) if obs.found
+                   else {"verdict": "unsure", "reason": "tip not seen"})
+            self.rederived += 1
+            moved = _moved_mm(ev.get("tip_mm"), new.get("tip_mm"))
+            if new["verdict"] == ev.get("verdict") and moved <= LOOK_TIP_MM:
+                self.agree += 1
+            else:
+                self.differences.append({"frame_index": obs.frame_index, "why": why,
+                                         "plane_b_frame": fe.index,
+                                         "recorded": ev.get("verdict"), "replayed": new["verdict"],
+                                         "tip_moved_mm": moved if math.isfinite(moved) else None})
+            self.looks[(obs.frame_index, why)] = {**ev, **new}
+
+    def _frame(self, fe):
+        from navigator.imaging.sources import Frame
+        from navigator.recording import read_image
+
+        try:
+            return Frame(fe.timestamp, read_image(fe.path), {"index": fe.index})
+        except InputError as err:
+            self.unread.append(f"plane B frame {fe.index}: {err}; its recorded look is used")
+            return None
+
+    def report(self) -> dict:
+        return {"looks": len(self.looks), "rederived": self.rederived, "agree": self.agree,
+                "differences": self.differences, "unread": self.unread}
+
+
+def _moved_mm(a, b) -> float:
+    """mm between two optional (3,) points: 0 when both are None, inf when one is."""
+    if a is None and b is None:
+        return 0.0
+    if a is None or b is None:
+        return math.inf
+    return float(np.linalg.norm(np.subtract(a, b)))
+
+
 def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None = None) -> dict:
-    """{"decisions", "agree", "differences": [...]} for a recording made by `run`/`demo`."""
+    """{"decisions", "agree", "differences": [...], "second_plane": {"looks", "rederived",
+    "agree", "differences", "unread"}} for a recording made by `run`/`demo`."""
     from navigator.app import goal_checker, wrong_branch_checker
     from navigator.imaging.carm import CArm
     from navigator.perception import Perception
     from navigator.recording import Recording, recorded_anatomy
-    from navigator.registration import Registration
     from navigator.viz import RunLogger
 
     rec = Recording.open(recording)
@@ -65,8 +149,7 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
                              "written by `navigator run` or `navigator demo`")
     anatomy = recorded_anatomy(s, rec.dir)
     carm = CArm(**s["calibration"]["carm"])
-    r = s["registration"]
-    registration = Registration(np.asarray(r["R"], float), np.asarray(r["t_mm"], float))
+    registration = recorded_registration(s["registration"])
     limits = _limits(s)
     plans = _plans(rec)
     # per plan: lumen centres (N,3), radii (N,) or None, centres and contacts in the image
@@ -79,8 +162,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
     by_frame: dict[int, list[dict]] = {}
     for ev in recorded:
         by_frame.setdefault(int(ev["frame_index"]), []).append(ev)
-    # a biplane's second plane: its frames are not recorded, its looks (the triangulated tip)
-    looks = {(int(ev["frame_index"]), ev["why"]): ev for ev in rec.events("second_view")}
+    plane_b = RecordedPlaneB(rec, anatomy, carm, s.get("target", "RCCA"))
+    looks = plane_b.looks
     logger = RunLogger(rrd) if rrd is not None else None
     mmpp = float(carm.mm_per_px_at_isocentre)
     at_goal = goal_checker(anatomy, s.get("target", "RCCA"), registration, carm)
@@ -102,6 +185,7 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
             state.last_seen = obs.timestamp
         if logger is not None and obs.tip_mm is not None:
             logger.log_tip(obs.timestamp, obs.tip_mm)
+        plane_b.at(obs)
         for ev in by_frame.get(obs.frame_index, []):
             want = ev["decision"]
             for key, val in (ev.get("state") or {}).items():
@@ -147,4 +231,4 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
     if logger is not None:
         logger.close()
     return {"recording": str(rec.dir), "decisions": len(recorded), "agree": agree,
-            "differences": diffs}
+            "differences": diffs, "second_plane": plane_b.report()}

@@ -32,15 +32,23 @@ DEFAULT_GRPC = "rerun+http://127.0.0.1:9876/proxy"
 LEVELS = {"DEBUG", "INFO", "WARN", "ERROR", "CRITICAL", "TRACE"}
 
 
-def default_blueprint() -> Any:
-    """3D view | (fluoroscopy over time series + text log)."""
+PLANE_ROOTS = {"a": "fluoro", "b": "fluoro_b"}  # imaging plane -> its 2D entity root
+
+
+def default_blueprint(biplane: bool = False) -> Any:
+    """3D view | (fluoroscopy over time series + text log); `biplane`: the second plane's
+    frames (its looks) beside the main plane's."""
     import rerun.blueprint as rrb
 
+    fluoro = rrb.Spatial2DView(origin="/fluoro", name="Fluoroscopy")
+    if biplane:
+        fluoro = rrb.Horizontal(fluoro, rrb.Spatial2DView(origin="/fluoro_b",
+                                                          name="Plane B (looks)"))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(origin="/world", name="Anatomy 3D"),
             rrb.Vertical(
-                rrb.Spatial2DView(origin="/fluoro", name="Fluoroscopy"),
+                fluoro,
                 rrb.Tabs(
                     rrb.TimeSeriesView(origin="/metrics/error", name="Tracking error [mm]"),
                     rrb.TimeSeriesView(origin="/metrics/latency", name="Latency [ms]"),
@@ -217,19 +225,22 @@ class RunLogger:
     # ------------------------------------------------------------------ per frame
     def log_frame(self, t: float, image: np.ndarray | None, detection: Any = None,
                   plan_px: np.ndarray | None = None, frame: int | None = None,
-                  truth_px: np.ndarray | None = None) -> None:
+                  truth_px: np.ndarray | None = None, plane: str = "a") -> None:
         """A fluoroscopy frame (subsampled/compressed per the settings) with overlays in px.
 
         detection: a WireDetection-like object or dict with found, tip_px (2,),
         centerline_px (M,2). plan_px (N,2): the projected plan. truth_px (K,2): the true
-        projected centerline (twin).
+        projected centerline (twin). plane: "b" for a biplane's second plane (under
+        fluoro_b/; every frame of it kept, none counted for image_every).
         """
         if not self.enabled:
             return
         rr, t0 = self._rr, time.perf_counter()
         self._time(t, frame)
         s = float(self.image_scale)
-        if image is not None and self._n_frames % self.image_every == 0:
+        root = PLANE_ROOTS[plane]
+        main = plane == "a"
+        if image is not None and (not main or self._n_frames % self.image_every == 0):
             img = np.asarray(image)
             if self.image_scale > 1:
                 img = _downscale(img, self.image_scale)
@@ -237,11 +248,11 @@ class RunLogger:
                 img = (img >> 8).astype(np.uint8)
             if img.ndim == 3 and img.shape[2] == 3:
                 img = np.ascontiguousarray(img[..., ::-1])  # OpenCV BGR -> RGB
+            picture = rr.Image(img)
             if self.jpeg_quality is not None and img.dtype == np.uint8:
-                self.rec.log("fluoro/image", rr.Image(img).compress(jpeg_quality=self.jpeg_quality))
-            else:
-                self.rec.log("fluoro/image", rr.Image(img))
-        if image is not None:
+                picture = picture.compress(jpeg_quality=self.jpeg_quality)
+            self.rec.log(f"{root}/image", picture)
+        if image is not None and main:
             self._n_frames += 1
         if detection is not None:
             get = detection.get if isinstance(detection, Mapping) else (
@@ -249,22 +260,23 @@ class RunLogger:
             found = bool(get("found", True))
             cl, tip = get("centerline_px"), get("tip_px")
             if found and cl is not None and len(cl):
-                self.rec.log("fluoro/wire", rr.LineStrips2D([np.asarray(cl, dtype=np.float32) / s],
-                                                            colors=(255, 60, 60), radii=0.6))
+                self.rec.log(f"{root}/wire", rr.LineStrips2D(
+                    [np.asarray(cl, dtype=np.float32) / s], colors=(255, 60, 60), radii=0.6))
             else:
-                self.rec.log("fluoro/wire", rr.Clear(recursive=False))
+                self.rec.log(f"{root}/wire", rr.Clear(recursive=False))
             if found and tip is not None:
-                self.rec.log("fluoro/tip", rr.Points2D(np.asarray(tip, dtype=np.float32).reshape(1, 2) / s,
-                                                       colors=(255, 255, 0), radii=2.0))
+                self.rec.log(f"{root}/tip", rr.Points2D(
+                    np.asarray(tip, dtype=np.float32).reshape(1, 2) / s,
+                    colors=(255, 255, 0), radii=2.0))
             else:
-                self.rec.log("fluoro/tip", rr.Clear(recursive=False))
+                self.rec.log(f"{root}/tip", rr.Clear(recursive=False))
         if plan_px is not None:
             pp = np.asarray(plan_px, dtype=np.float32).reshape(-1, 2) / s
-            self.rec.log("fluoro/plan", rr.LineStrips2D([pp], colors=(80, 160, 255), radii=0.5))
-            self.rec.log("fluoro/plan/nodes", rr.Points2D(pp, colors=(80, 160, 255), radii=1.5))
+            self.rec.log(f"{root}/plan", rr.LineStrips2D([pp], colors=(80, 160, 255), radii=0.5))
+            self.rec.log(f"{root}/plan/nodes", rr.Points2D(pp, colors=(80, 160, 255), radii=1.5))
         if truth_px is not None:
             tp = np.asarray(truth_px, dtype=np.float32).reshape(-1, 2) / s
-            self.rec.log("fluoro/truth", rr.LineStrips2D([tp], colors=(0, 255, 120), radii=0.4))
+            self.rec.log(f"{root}/truth", rr.LineStrips2D([tp], colors=(0, 255, 120), radii=0.4))
         self._timed("log_frame", t0)
 
     def log_tip(self, t: float, p3d: np.ndarray, cov3: np.ndarray | None = None,

@@ -371,7 +371,8 @@ def test_a_live_biplane_on_files_confirms_the_goal_with_its_second_plane(tmp_pat
     """--source images:A --source-b images:B (robot none), both planes' calibrations and
     landmark pixels: the tools drawn with the wire's tip at the RCCA goal in both planes.
     The main plane claims the goal, plane B's frame of the same time confirms it, the tip
-    triangulated at the drawn one; the session records plane B. A second plane without
+    triangulated at the drawn one; the recording keeps plane B (its session entry and the
+    frame it judged), and replay takes the look again on that frame. A second plane without
     its calibration, with a wrong one (view angle 30 deg off), or with fewer than 2
     landmarks picked in both planes, is refused before anything moves."""
     import json
@@ -382,8 +383,9 @@ def test_a_live_biplane_on_files_confirms_the_goal_with_its_second_plane(tmp_pat
     from navigator.anatomy import load
     from navigator.errors import InputError
     from navigator.imaging.render import FluoroRenderer
-    from navigator.recording import Recording
+    from navigator.recording import Recording, read_image
     from navigator.registration import landmark_point
+    from navigator.replay import replay
 
     anatomy = load("classic")
     carm0 = load_carm()
@@ -421,6 +423,10 @@ def test_a_live_biplane_on_files_confirms_the_goal_with_its_second_plane(tmp_pat
     assert b["carm"]["primary_deg"] == -60.0 and b["carm"]["isocentre_mm"] == pytest.approx(
         list(carm.isocentre_mm))
     assert b["registration"]["method"] == "biplane" and b["source"].startswith("images:")
+    kept = r.plane_b_frames()[0].path  # the frame plane B judged, losslessly
+    assert np.array_equal(read_image(kept), read_image(tmp_path / "b" / "000.png"))
+    rep = replay(tmp_path / "rec")
+    assert rep["differences"] == [] and rep["second_plane"]["agree"] == 1
     with pytest.raises(InputError, match="--calibration-b"):
         app.run_navigation(replace(cfg, calibration_b=None))
     with pytest.raises(InputError, match="needs the closed loop"):

@@ -10,9 +10,10 @@ from typer.testing import CliRunner
 from navigator.app import RunConfig, run_navigation
 from navigator.cli import build_app
 from navigator.loop import STOP_REASONS, LoopLimits
-from navigator.recording import Recording
+from navigator.recording import Recording, read_image
 from navigator.replay import replay
 from navigator.twin.rig import TwinSettings
+from navigator.viz import rrd_entity_paths
 
 
 @pytest.fixture(scope="module")
@@ -86,6 +87,49 @@ def test_the_twins_second_plane_looks_when_the_steps_run_out_and_triangulates_th
     assert look["verdict"] == "not_goal" and look["goal_distance_mm"] > 20.0
     assert r.session["plane_b"]["registration"]["method"] == "biplane"
     assert r.session["plane_b"]["carm"]["primary_deg"] == -45.0
+    recorded_b = r.plane_b_frames()  # the frame plane B judged, kept losslessly
+    assert list(recorded_b) == [0] and recorded_b[0].timestamp == pytest.approx(
+        r.frame_events()[look["frame_index"]]["t"])
+    assert read_image(recorded_b[0].path).shape == (1024, 1024)
+    assert {"/fluoro_b/image", "/fluoro_b/tip"} <= rrd_entity_paths(rec / "run.rrd")
+
+
+def _copy_run(rec, to):
+    import shutil
+
+    shutil.copytree(rec, to)
+    return to
+
+
+def test_replay_rederives_the_second_planes_look_from_its_recorded_frame(short_run, tmp_path):
+    """Replay segments plane B's recorded frame again and triangulates it with the main
+    plane's tip found again: the look agrees with the recorded one. A blanked plane-B frame
+    (no wire in it) makes the replayed look differ, and the CLI says so and fails; a
+    truncated one is reported unreadable and the recorded look is used, the decisions
+    still agreeing."""
+    import cv2
+
+    _res, rec = short_run
+    rep = replay(rec)
+    assert rep["second_plane"] == {"looks": 1, "rederived": 1, "agree": 1, "differences": [],
+                                   "unread": []}
+    blank = _copy_run(rec, tmp_path / "blank")
+    path = Recording.open(blank).plane_b_frames()[0].path
+    img = read_image(path)
+    cv2.imwrite(str(path), np.full_like(img, int(np.median(img))))
+    rep = replay(blank)
+    [d] = rep["second_plane"]["differences"]
+    assert (d["why"], d["recorded"], d["replayed"], d["tip_moved_mm"]) == (
+        "end", "not_goal", "unsure", None)
+    out = CliRunner().invoke(build_app(), ["replay", str(blank)])
+    assert out.exit_code == 1 and "recorded not_goal -> replayed unsure" in out.output
+    torn = _copy_run(rec, tmp_path / "torn")
+    path = Recording.open(torn).plane_b_frames()[0].path
+    path.write_bytes(path.read_bytes()[:200])
+    rep = replay(torn)
+    b = rep["second_plane"]
+    assert b["rederived"] == 0 and "plane B frame 0" in b["unread"][0]
+    assert rep["differences"] == []
 
 
 def test_the_second_plane_brings_a_tip_left_short_of_the_goal_on_and_replay_agrees(
@@ -93,8 +137,8 @@ def test_the_second_plane_brings_a_tip_left_short_of_the_goal_on_and_replay_agre
     """The classic RCCA plan cut 3 steps short: when its steps run out, the second plane
     triangulates the tip short of the goal along the route and the last step is sent again
     further (decisions marked end_look), each by 0.6 of the recorded triangulated lag;
-    the tip ends nearer the goal than the first look found it. Replay, which reads the
-    recorded looks (plane B's frames are not recorded), agrees on every decision."""
+    the tip ends nearer the goal than the first look found it. Replay, which takes every
+    look again on plane B's recorded frames, agrees on every look and decision."""
     import navigator.app as app
     from navigator.loop import goal_lag_correction_mm
 
@@ -128,6 +172,9 @@ def test_the_second_plane_brings_a_tip_left_short_of_the_goal_on_and_replay_agre
     assert found[-1]["goal_distance_mm"] < found[0]["goal_distance_mm"]
     rep = replay(rec)
     assert rep["decisions"] > 0 and rep["differences"] == []
+    b = rep["second_plane"]
+    n = sum(e.get("type") == "second_view" for e in events)
+    assert b["looks"] == n and b["rederived"] == b["agree"] == n
 
 
 def test_replay_reproduces_the_recorded_decisions(short_run):

@@ -11,7 +11,7 @@ import warnings
 import numpy as np
 import pytest
 
-from navigator.recording import Recording, read_jsonl
+from navigator.recording import Recording, read_image, read_jsonl
 
 CHILD = textwrap.dedent("""
     import sys, numpy as np
@@ -21,6 +21,8 @@ CHILD = textwrap.dedent("""
     while True:  # until killed
         img = np.random.default_rng(i).integers(0, 65536, size=(256, 256), dtype=np.uint16)
         w.write_frame(i, 0.05 * i, img)
+        if i % 3 == 0:  # a biplane's second plane, at its looks
+            w.write_frame(i // 3, 0.05 * i, img[::-1].copy(), plane="b")
         # a big event so that the kill often lands in the middle of a line
         w.append_event({"kind": "frame", "index": i, "t": 0.05 * i,
                         "detection": {"centerline_px": np.random.rand(3000, 2) * 1000}})
@@ -59,6 +61,8 @@ def test_sigkill_mid_run_leaves_every_completed_frame_and_event_readable(tmp_pat
         rec = Recording.open(rec_dir)
         listed = read_jsonl(rec_dir / "frames.jsonl")
         frames = list(rec.frames())
+        b = rec.plane_b_frames()
+        listed_b = read_jsonl(rec_dir / "frames_b.jsonl")
     assert rec.session["target"] == "LCCA"
     assert len(listed) >= 6
     got = {i: img for i, _, img in frames}
@@ -68,6 +72,12 @@ def test_sigkill_mid_run_leaves_every_completed_frame_and_event_readable(tmp_pat
     assert sorted(got) == on_disk
     for i in on_disk:
         np.testing.assert_array_equal(got[i], _expected(i))
+    # so does every frame of plane B
+    on_disk_b = sorted(int(p.stem) for p in (rec_dir / "frames_b").glob("[0-9]*.png"))
+    assert on_disk_b and sorted(b) == on_disk_b
+    assert set(e["index"] for e in listed_b) <= set(on_disk_b)
+    for j in on_disk_b:
+        np.testing.assert_array_equal(read_image(b[j].path), _expected(3 * j)[::-1])
     # events parse up to the torn line: consecutive, complete, none missing before the tail
     ev = rec.events()
     assert [e["index"] for e in ev] == list(range(len(ev)))

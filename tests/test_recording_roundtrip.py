@@ -201,6 +201,29 @@ def test_frame_listed_nowhere_but_present_under_its_final_name_is_still_read(tmp
     assert [i for i, _, _ in rec.frames()] == [0, 1]
 
 
+@pytest.mark.parametrize("background", [True, False])
+def test_a_second_planes_frames_are_kept_apart_from_the_main_planes(tmp_path, background):
+    """plane "b" frames go to frames_b/ with their own index, losslessly; the main plane's
+    frames and count are untouched; one renamed into place but never indexed (a crash)
+    is still listed, a recording without any has none."""
+    with RecordingWriter(tmp_path / "r", {}, background=background) as w:
+        w.write_frame(0, 0.0, _img8(0))
+        assert w.write_frame(7, 0.25, _img16(7), plane="b") == "frames_b/000007.png"
+        w.write_frame(1, 0.5, _img8(1))
+        w.flush()
+        assert w.n_frames_written == 2
+    cv2.imwrite(str(tmp_path / "r" / "frames_b" / "000009.png"), _img8(9))
+    rec = Recording.open(tmp_path / "r")
+    assert [i for i, _, _ in rec.frames()] == [0, 1]
+    b = rec.plane_b_frames()
+    assert sorted(b) == [7, 9] and b[7].timestamp == 0.25 and np.isnan(b[9].timestamp)
+    np.testing.assert_array_equal(cv2.imread(str(b[7].path), cv2.IMREAD_UNCHANGED), _img16(7))
+    with RecordingWriter(tmp_path / "one", {}) as w:
+        w.write_frame(0, 0.0, _img8(0))
+    assert Recording.open(tmp_path / "one").plane_b_frames() == {}
+    assert not (tmp_path / "one" / "frames_b").exists()
+
+
 def test_frame_event_serialises_detections_and_drops_empty_fields(tmp_path):
     from navigator.recording import frame_event
 
