@@ -315,3 +315,59 @@ def test_a_spliced_plan_is_recorded_and_replayed_as_the_loop_used_it(tmp_path, m
     assert rep["decisions"] > 0 and rep["differences"] == []
     analysis = analyze_recording(r)
     assert {n.plan_id for n in analysis.nodes} - {0}
+
+
+def test_a_retry_grid_branches_off_the_recorded_state_and_reports_where_the_tip_ends(
+        short_run):
+    """From the state before a recorded command: no pull-back, turn or advance leaves the
+    true tip where the recording has it; a 10 mm pull-back brings it back; each cell says
+    which vessel the tip ends in and how far from the goal. A move that is not there is a
+    clear error; the CLI prints the table."""
+    from navigator.errors import InputError
+    from navigator.twin.whatif import retry_grid
+
+    _res, rec = short_run
+    r = Recording.open(rec)
+    move = [e for e in r.events() if e.get("type") == "command"][6]
+    g = retry_grid(rec, move["move_id"], [0.0, 10.0], [0.0, 90.0], advance_mm=0.0)
+    from navigator.loop import LOOK_EVENTS
+
+    seen = [e["frame_index"] for e in r.events() if e.get("type") in LOOK_EVENTS
+            and e.get("frame_index", -1) >= 0 and e["seq"] < move["seq"]][-1]
+    truth = r.frame_events()[seen]["truth"]["guidewire_tip"]  # the tools as last looked at
+    assert np.linalg.norm(np.subtract(g["at"]["tip_mm"], truth)) < 1e-3
+    cells = {(c["back_mm"], c["roll_deg"]): c for c in g["rows"]}
+    assert np.linalg.norm(np.subtract(cells[0.0, 0.0]["tip_mm"], g["at"]["tip_mm"])) < 1e-3
+    start = np.asarray(r.session["plan"]["start_point"])
+    assert (np.linalg.norm(np.subtract(cells[10.0, 0.0]["tip_mm"], start))
+            < np.linalg.norm(np.subtract(g["at"]["tip_mm"], start)) - 5.0)
+    assert all(c["vessel"] and c["goal_distance_mm"] > 0 for c in g["rows"])
+    with pytest.raises(InputError, match="no command whose move_id starts with 'nowhere'"):
+        retry_grid(rec, "nowhere", [0.0], [0.0])
+    out = CliRunner().invoke(build_app(), ["whatif", str(rec), "--at", move["move_id"],
+                                           "--back", "0,10", "--rolls", "0:90:90",
+                                           "--advance", "5"])
+    assert out.exit_code == 0, out.output
+    assert "roll deg" in out.output and len(out.output.strip().splitlines()) == 4
+    bad = CliRunner().invoke(build_app(), ["whatif", str(rec), "--at", "plan0", "--rolls", "a:b"])
+    assert bad.exit_code != 0 and "start:stop:step" in str(bad.exception) + bad.output
+
+
+def test_the_vessel_of_a_point_on_a_mesh_follows_its_branch_polylines(tmp_path):
+    """On a mesh (not a phantom by name) the branch labels' polylines tell the vessel: a
+    point on the BCA's centreline is in the BCA that far along it; the aortic root is in
+    none of the branches. On a phantom the phantom's own vessels answer."""
+    from navigator.anatomy import load, save
+    from navigator.twin.whatif import vessel_of
+
+    classic = load("classic")
+    mesh = load(str(save(classic, tmp_path / "classic.stl")[0]))
+    bca = np.asarray(mesh.landmarks["BCA"], float)
+    mid = 0.5 * (bca[3] + bca[4])
+    arc = np.sum(np.linalg.norm(np.diff(bca[:4], axis=0), axis=1)) + 0.5 * np.linalg.norm(
+        bca[4] - bca[3])
+    name, depth = vessel_of(mesh, mid)
+    assert name == "BCA" and depth == pytest.approx(arc, abs=0.5)
+    root = np.asarray(mesh.landmarks["ascending_aorta"], float)[0]
+    assert vessel_of(mesh, root)[0] == "aorta"
+    assert vessel_of(classic, mid)[0] == "BCA"

@@ -68,3 +68,128 @@ def replay_mechanics(recording: str | Path, until=None):
             if e.get("frame_index", -1) >= 0:
                 frames[int(e["frame_index"])] = shapes
     return mech, last, pre, frames
+
+
+_STATE = ("_ins", "_rot", "_tip", "_X", "_s", "_A", "_anch", "_fn", "_lens", "_last")
+
+
+def fork(mech):
+    """A copy of a `WireMechanics` to drive another way (its mesh and kernels shared)."""
+    import copy
+
+    twin = copy.copy(mech)
+    for name in _STATE:
+        setattr(twin, name, copy.deepcopy(getattr(mech, name)))
+    return twin
+
+
+VESSEL_MARGIN_MM = 2.0
+
+
+def vessel_of(anatomy, point) -> tuple[str, float]:
+    """(vessel, mm along it) of a point (3,) mm: a phantom's (`phantoms.vessel_at`), else
+    the branch label (`regions.BRANCHES`, a polyline of 2+ points) whose polyline passes
+    within its local radius (at the polyline's nearest vertex) + VESSEL_MARGIN_MM of the
+    point (a wire rides the wall; a coarse polyline cuts the bends), nearest relative to
+    that radius first; ("aorta", nan) when none does."""
+    from navigator.anatomy.phantoms import PHANTOMS, vessel_at
+    from navigator.anatomy.regions import BRANCHES, local_radius
+
+    if anatomy.name in PHANTOMS and not anatomy.source:
+        return vessel_at(anatomy.name, point)
+    p = np.asarray(point, float).reshape(3)
+    best = (np.inf, "aorta", float("nan"))
+    for label in BRANCHES:
+        P = np.asarray(anatomy.landmarks.get(label, ()), float).reshape(-1, 3)
+        if len(P) < 2:
+            continue
+        d, s, i = _nearest_on_polyline(p, P)
+        r = local_radius(anatomy, P[i])
+        r = r if np.isfinite(r) else 0.0
+        if d <= r + VESSEL_MARGIN_MM and d / max(r, 1e-9) < best[0]:
+            best = (d / max(r, 1e-9), label, s)
+    return best[1], best[2]
+
+
+def _nearest_on_polyline(p: np.ndarray, P: np.ndarray) -> tuple[float, float, int]:
+    """(distance mm, arc length mm from P[0], nearest vertex index) of p to polyline P."""
+    seg = P[1:] - P[:-1]
+    length = np.linalg.norm(seg, axis=1)
+    t = np.clip(np.einsum("ij,ij->i", p - P[:-1], seg) / np.maximum(length, 1e-12) ** 2, 0, 1)
+    q = P[:-1] + t[:, None] * seg
+    d = np.linalg.norm(q - p, axis=1)
+    j = int(np.argmin(d))
+    arc = float(np.sum(length[:j]) + t[j] * length[j])
+    return float(d[j]), arc, j + int(t[j] > 0.5)
+
+
+def retry_grid(recording: str | Path, at_move: str, backs_mm, rolls_deg,
+               advance_mm: float = 50.0, catheter_follows: bool = False,
+               step_mm: float = 2.0) -> dict:
+    """What a retry would do from the state just before the command `at_move` (a move_id,
+    or its start) of a twin recording: for every pull-back b in `backs_mm` (both tools, mm)
+    and turn r in `rolls_deg` (both tools, deg, from the rolls they had), the wire advanced
+    `advance_mm` alone (the catheter parked; `catheter_follows`: both) in steps of `step_mm`,
+    each solved as the driver sends it. {"at": the tools' axes and tips then, "rows": [{"back_mm",
+    "roll_deg", "vessel", "depth_mm", "goal_distance_mm", "in_goal", "catheter_vessel",
+    "tip_mm"}]}: where the true tips end (`vessel_of`; the goal ball of `app.goal_sphere`)."""
+    from navigator.app import goal_sphere
+    from navigator.recording import Recording, recorded_anatomy
+    from navigator.robot.config import load_config
+
+    rec = Recording.open(recording)
+    moves = [e for e in rec.events() if e.get("type") == "command"]
+    first = next((e for e in moves if str(e.get("move_id", "")).startswith(at_move)), None)
+    if first is None:
+        raise InputError(f"{rec.dir}: no command whose move_id starts with {at_move!r} "
+                         f"(the first are {', '.join(e['move_id'] for e in moves[:3])})")
+    if not step_mm > 0 or not np.isfinite(advance_mm):
+        raise InputError(f"need step_mm > 0 and a finite advance_mm, got {step_mm}, {advance_mm}")
+    mech, here, pre, frames = replay_mechanics(recording,
+                                               until=lambda e: e["seq"] == first["seq"])
+    anatomy = recorded_anatomy(rec.session, rec.dir)
+    centre, radius = goal_sphere(anatomy, rec.session.get("target", "RCCA"))
+    decimals = load_config().decimals
+    shape = frames[max(frames)] if frames else mech.update(_rounded(here, decimals, pre))
+
+    def drive(m, a, b, n, now):
+        """Solve n steps from axes a to b; `now` (the shape) when a is b (nothing is sent)."""
+        for i in range(1, n + 1) if any(a[k] != b[k] for k in AXES) else ():
+            now = m.update(_rounded({k: a[k] + (b[k] - a[k]) * i / n for k in AXES},
+                                    decimals, pre))
+        return now
+
+    def steps(mm: float, per: float) -> int:
+        return max(1, int(np.ceil(abs(mm) / per)))
+
+    rows = []
+    for back in map(float, backs_mm):
+        pulled = dict(here)
+        for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):
+            pulled[a] = max(pulled[a] - back, 0.0)
+        m0 = fork(mech)
+        at_back = drive(m0, here, pulled, steps(back, step_mm), shape)
+        for roll in map(float, rolls_deg):
+            m = fork(m0)
+            turned = dict(pulled)
+            turned["guidewire_rotation_deg"] += roll
+            turned["catheter_rotation_deg"] += roll
+            end = drive(m, pulled, turned, steps(roll, 60.0), at_back)
+            on = dict(turned)
+            on["guidewire_insertion_mm"] += advance_mm
+            if catheter_follows:
+                on["catheter_insertion_mm"] += advance_mm
+            end = drive(m, turned, on, steps(advance_mm, step_mm), end)
+            tip = np.asarray(end.guidewire_tip, float)
+            vessel, depth = vessel_of(anatomy, tip)
+            d = float(np.linalg.norm(tip - centre))
+            rows.append({"back_mm": back, "roll_deg": roll, "vessel": vessel,
+                         "depth_mm": None if not np.isfinite(depth) else float(depth),
+                         "goal_distance_mm": d, "in_goal": bool(d <= radius),
+                         "catheter_vessel": vessel_of(anatomy, end.catheter_tip)[0],
+                         "tip_mm": tip.round(3).tolist()})
+    return {"recording": str(rec.dir), "at_move": first["move_id"],
+            "at": {"axes": here, "tip_mm": np.asarray(shape.guidewire_tip).round(3).tolist(),
+                   "vessel": vessel_of(anatomy, shape.guidewire_tip)[0],
+                   "catheter_vessel": vessel_of(anatomy, shape.catheter_tip)[0]},
+            "advance_mm": advance_mm, "catheter_follows": catheter_follows, "rows": rows}
