@@ -180,6 +180,20 @@ class LoopLimits:
                                    # slide past the BCA's ostium into the ascending aorta).
                                    # 1 gains stEVE RCCA runs and loses 3 of the 288 phantom
                                    # runs (`bench loop --modes closed,closed-wire-led`, README)
+    probe_after_replans: int | None = None  # None: never. From this many replans on, a
+                                   # retry with the tip off the route in no wrong branch is
+                                   # first an ostium probe (`_probe`; 0 brings stEVE RCCA
+                                   # from 2 to 5 of 18 and loses 5 of 144 phantom runs,
+                                   # `bench loop --modes closed-probe-early`, README):
+                                   # both tools pulled back
+    probe_back_mm: float = 20.0    # this far from where they are, then at each turn of
+                                   # PROBE_ROLLS_DEG the wire alone advanced up to
+    probe_advance_mm: float = 25.0  # this far in steps of
+    probe_step_mm: float = 5.0     # this, looking after each (stEVE RCCA, `navigator
+                                   # whatif`: from the first retry, 20 mm back and turned
+                                   # 120-240 deg, 25 mm of wire in 5 mm steps goes up the
+                                   # BCA in seeds 0, 3, 13; in one 10 mm step it does not)
+    max_probes: int = 2            # per run
     wrong_branch_mm: float = 1.0   # a back-projected tip in a wrong branch (an avoid region)
                                    # this far outside the route's 3D corridor (vessel radius
                                    # + lumen_margin_mm) is off the route, though its image
@@ -281,6 +295,7 @@ class LoopState:
     align_offset_deg: float = 0.0  # the part of roll_offset_deg the alignments turned
     step_aligns: int = 0           # ... at the current step
     catch_ups: int = 0             # the parked catheter brought up over the held wire
+    probes: int = 0                # ostium probes made (`_probe`)
     second_looks: int = 0          # the second plane asked so far
     refuted_px: np.ndarray | None = None  # where the tip was when it refuted a goal (px)
 
@@ -292,11 +307,12 @@ def floats_or_none(v) -> list[float] | None:
 
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
 LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up", "take_back",
-               "watch", "second_view")
+               "watch", "second_view", "probe_check")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 CATHETER_LEAD_MM, LEAD_AFTER_RETRIES = 6.0, 4
+PROBE_ROLLS_DEG = tuple(float(r) for r in range(0, 360, 30))  # an ostium probe's turns
 # roll offsets (deg, both tools, from the present roll) an alignment looks at, in order
 ALIGN_ROLLS_DEG = (60.0, 120.0, 180.0, 240.0, 300.0)
 ALIGN_GAIN = 0.5  # a new roll is kept only when it brings the tip at least this much nearer
@@ -1164,7 +1180,8 @@ class NavigationLoop:
                     arrival = None  # the catch-up came between that frame and the next
             elif dec.kind == "retry":
                 st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
-                self._retry(axes, self._wire_led(obs))
+                if not (self._probe_due(obs) and self._probe()):
+                    self._retry(axes, self._wire_led(obs))
                 arrival = None  # the retry's own moves came between that frame and the next
             elif dec.kind == "skip":
                 self._skip_to(dec.node)
@@ -1366,11 +1383,91 @@ class NavigationLoop:
         are done and the tip is seen off the route but in no wrong branch (it went on past
         the ostium; in a wrong branch the catheter's angled tip is what turns the wire out:
         wire-led there too, bovine LCCA lost 15 of its 30 runs that replan)."""
+        return self._gone_on(obs, self.limits.lead_after_replans)
+
+    def _gone_on(self, obs: Observation, after: int | None) -> bool:
+        """`after` replans done (None: never), the catheter following and the tip of this
+        retry seen in no wrong branch: it went on past an ostium."""
         st = self.state
-        after = self.limits.lead_after_replans
         return bool(st.catheter_follows and after is not None and st.replans >= after
                     and obs.found and obs.tip_mm is not None
                     and not self.in_wrong_branch(np.asarray(obs.tip_mm, float)))
+
+    def _probe_due(self, obs: Observation) -> bool:
+        """An ostium probe instead of this retry (`_gone_on` from probe_after_replans on):
+        probes left and an ostium ahead of the last good step (`_ostium_ahead`)."""
+        lim = self.limits
+        return (self.state.probes < lim.max_probes
+                and self._gone_on(obs, lim.probe_after_replans) and self._ostium_ahead() > 0)
+
+    def _ostium_ahead(self) -> int:
+        """The first node from the last good step on whose radius is at most branch_narrow
+        times its predecessor's (the route enters a narrower vessel there: the tip seen at
+        its ostium, in the wide vessel's corridor, has not entered it); -1: none."""
+        r = np.asarray(self.radii, float)
+        g = max(self.state.good_step, 1)
+        drops = np.flatnonzero(r[g:] <= self.limits.branch_narrow * r[g - 1:-1]) + g
+        return int(drops[0]) if len(drops) else -1
+
+    def _probe(self) -> bool:
+        """Ostium probe: both tools pulled back probe_back_mm from where they are (the
+        angled catheter before the ostium the wire slid past), then for each turn of
+        PROBE_ROLLS_DEG both turned and the wire alone advanced probe_step_mm at a time, up
+        to probe_advance_mm, looked at after each ("probe_check"); a tip out of the route's
+        corridor (or unseen) ends that turn's try, the wire pulled back. The first tip seen
+        in the corridor beyond the ostium keeps its roll, the catheter parked: the loop
+        goes on from the node reached (True). None: the wire back at the start (False)."""
+        st, lim = self.state, self.limits
+        j, st.probes = self._ostium_ahead(), st.probes + 1
+        if st.commands >= lim.max_steps:
+            return False
+        start = dict(st.last_axes)
+        for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):
+            start[a] = max(start[a] - lim.probe_back_mm, lim.min_insertion_mm)
+        start["catheter_insertion_mm"] = min(start["catheter_insertion_mm"],
+                                             start["guidewire_insertion_mm"])
+        self._emit("probe", attempt=st.probes, ostium_node=j, back_mm=lim.probe_back_mm)
+        tag = f"plan{st.replans}-probe{st.probes}"
+        self._command(start, f"{tag}-back-c{st.commands}", None)
+        self._probe_check(j, 0.0, 0.0)  # the tools settle there (the twin: one solve a look)
+        for off in PROBE_ROLLS_DEG:
+            turned = dict(start)
+            turned["guidewire_rotation_deg"] += off
+            turned["catheter_rotation_deg"] += off
+            self._command(turned, f"{tag}-r{off:g}-c{st.commands}", None)
+            fed, node = 0.0, self._probe_check(j, off, 0.0)
+            while fed < lim.probe_advance_mm and node == -1 and st.commands < lim.max_steps:
+                fed = min(fed + lim.probe_step_mm, lim.probe_advance_mm)
+                on = dict(turned, guidewire_insertion_mm=turned["guidewire_insertion_mm"] + fed)
+                self._command(on, f"{tag}-r{off:g}-f{fed:g}-c{st.commands}", None)
+                node = self._probe_check(j, off, fed)
+            if node >= 0:
+                st.roll_offset_deg = wrap_roll(st.roll_offset_deg - st.align_offset_deg + off)
+                st.align_offset_deg, st.retries = 0.0, 0
+                st.catheter_parked_mm = float(start["catheter_insertion_mm"])
+                self._skip_to(node)
+                self._emit("probe_found", roll_offset_deg=st.roll_offset_deg, node=node,
+                           fed_mm=fed)
+                return True
+            self._command(turned, f"{tag}-r{off:g}-back-c{st.commands}", None)
+        self._command(start, f"{tag}-end-c{st.commands}", None)
+        return False
+
+    def _probe_check(self, j: int, off: float, fed: float) -> int:
+        """A look during a probe: the node (> j + 1) the tip is seen at in the route's
+        corridor beyond the ostium node j, -1 in the corridor short of that, -2 out of it
+        or unseen."""
+        obs = self.observer.observe(after=self.clock())
+        node = -2
+        if obs.found and obs.tip_px is not None:
+            excess, _side, _tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
+                                                     self.mm_per_px, self.limits)
+            if excess <= 0 and not self._deep_in_wrong_branch(obs):
+                reached = node_reached(obs.tip_px, self.points_px, j)
+                node = reached if reached > j + 1 else -1  # a node into the branch
+        self._emit("probe_check", frame_index=obs.frame_index, roll_offset_deg=off, fed_mm=fed,
+                   tip_px=floats_or_none(obs.tip_px if obs.found else None), node=node)
+        return node
 
     def _retry(self, axes: dict, wire_led: bool = False) -> None:
         """Closed-loop roll search: pull both tools back `retract_mm` behind where the tip was

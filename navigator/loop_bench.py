@@ -16,6 +16,8 @@ MODES = {
     "closed": (True, "steered", {}),
     "closed-no-align": (True, "steered", {"align_mm": math.inf}),  # never onto the planned wall
     "closed-wire-led": (True, "steered", {"lead_after_replans": 1}),
+    "closed-probe": (True, "steered", {"probe_after_replans": 1}),  # ostium probes
+    "closed-probe-early": (True, "steered", {"probe_after_replans": 0}),
     "closed-one-plane": (True, "steered", {}, {"twin_plane_b_deg": None}),  # no second plane
     "closed-biplane": (True, "steered", {}, {"twin_biplane_tracking": True}),  # every tip 3D
     "open-steered": (False, "steered", {"align_mm": math.inf}),
@@ -80,6 +82,8 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
                                       for e in looks)
     row["second_plane_goal_at_end"] = sum(e["verdict"] == "goal" and e["why"] == "end"
                                           for e in looks)
+    row["probes"] = [sum(e.get("type") == kind for e in events)  # made, wire got in
+                     for kind in ("probe", "probe_found")]
     row["ended_in"] = ended_in(anatomy, res.final_true_tip_mm)
     depth = wrong_branch_depths_mm(anatomy, target, _true_tips(rec))
     row["wrong_branch_depth_mm_max"] = round(float(depth.max()), 1) if depth.size else None
