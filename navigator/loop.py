@@ -192,7 +192,7 @@ class LoopLimits:
     probe_step_mm: float = 5.0     # this, looking after each (stEVE RCCA, `navigator
                                    # whatif`: from the first retry, 20 mm back and turned
                                    # 120-240 deg, 25 mm of wire in 5 mm steps goes up the
-                                   # BCA in seeds 0, 3, 13; in one 10 mm step it does not)
+                                   # BCA in seeds 0, 3, 13; in 10 mm steps, in 0 not)
     max_probes: int = 2            # per run
     wrong_branch_mm: float = 1.0   # a back-projected tip in a wrong branch (an avoid region)
                                    # this far outside the route's 3D corridor (vessel radius
