@@ -406,7 +406,7 @@ def along_path_shortfall_mm(tip_mm: np.ndarray, points: np.ndarray, k: int) -> f
     return float(np.dot(points[k] - np.asarray(tip_mm, float), seg / norm))
 
 
-def _closest_on_polyline(p: np.ndarray, path: np.ndarray,
+def closest_on_polyline(p: np.ndarray, path: np.ndarray,
                          open_start: bool = False) -> tuple[float, float]:
     """(distance, arc length of the closest point) of p to the polyline path (N, d).
     open_start: the first segment goes on behind the first point (arc length < 0 there)."""
@@ -426,7 +426,7 @@ def _closest_on_polyline(p: np.ndarray, path: np.ndarray,
 
 def lateral_px(tip_px: np.ndarray, path_px: np.ndarray) -> float:
     """Distance (px) from the tip to the projected path polyline (N, 2)."""
-    return _closest_on_polyline(np.asarray(tip_px, float), np.asarray(path_px, float))[0]
+    return closest_on_polyline(np.asarray(tip_px, float), np.asarray(path_px, float))[0]
 
 
 SHORTFALL_WINDOW = 6  # nodes either side of k searched for the tip's place along the path
@@ -452,7 +452,7 @@ def along_path_shortfall_px(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> 
     sub = path[i0:k + SHORTFALL_WINDOW + 1]
     if len(sub) < 2:
         return 0.0
-    _d, s_tip = _closest_on_polyline(np.asarray(tip_px, float), sub, open_start=i0 == 0)
+    _d, s_tip = closest_on_polyline(np.asarray(tip_px, float), sub, open_start=i0 == 0)
     s_k = float(np.linalg.norm(np.diff(path[i0:k + 1], axis=0), axis=1).sum())
     return s_k - s_tip
 
@@ -501,7 +501,7 @@ def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
     sub = path[i0:k + SHORTFALL_WINDOW + 1]
     if len(sub) < 2:
         return k
-    _d, s_tip = _closest_on_polyline(np.asarray(tip_px, float), sub)
+    _d, s_tip = closest_on_polyline(np.asarray(tip_px, float), sub)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(sub, axis=0), axis=1))])
     return i0 + int(np.searchsorted(s, s_tip + 1e-9, side="right")) - 1
 
@@ -1273,7 +1273,7 @@ class NavigationLoop:
         first = target_vessel_node(self.radii, self.limits.branch_narrow)
         if c is None or not np.all(np.isfinite(c)) or first == 0:
             return -math.inf
-        d, s = _closest_on_polyline(np.asarray(c, float), self.points_px[first:])
+        d, s = closest_on_polyline(np.asarray(c, float), self.points_px[first:])
         tol = float(corridor_half_width_mm(np.max(self.radii[first:]), self.limits))
         return s * self.mm_per_px if d * self.mm_per_px <= tol else -math.inf
 
@@ -1459,12 +1459,9 @@ class NavigationLoop:
         or unseen."""
         obs = self.observer.observe(after=self.clock())
         node = -2
-        if obs.found and obs.tip_px is not None:
-            excess, _side, _tol = corridor_excess_mm(obs.tip_px, self.points_px, self.radii,
-                                                     self.mm_per_px, self.limits)
-            if excess <= 0 and not self._deep_in_wrong_branch(obs):
-                reached = node_reached(obs.tip_px, self.points_px, j)
-                node = reached if reached > j + 1 else -1  # a node into the branch
+        if self._on_route(obs):
+            reached = node_reached(obs.tip_px, self.points_px, j)
+            node = reached if reached > j + 1 else -1  # a node into the branch
         self._emit("probe_check", frame_index=obs.frame_index, roll_offset_deg=off, fed_mm=fed,
                    tip_px=floats_or_none(obs.tip_px if obs.found else None), node=node)
         return node

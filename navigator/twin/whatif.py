@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from navigator.errors import InputError
-from navigator.loop import AXES, LOOK_EVENTS
+from navigator.loop import AXES, LOOK_EVENTS, closest_on_polyline
 
 
 def _rounded(axes: dict, decimals: int, pre_mm: float):
@@ -87,40 +87,41 @@ VESSEL_MARGIN_MM = 2.0
 
 
 def vessel_of(anatomy, point) -> tuple[str, float]:
-    """(vessel, mm along it) of a point (3,) mm: a phantom's (`phantoms.vessel_at`), else
-    the branch label (`regions.BRANCHES`, a polyline of 2+ points) whose polyline passes
-    within its local radius (at the polyline's nearest vertex) + VESSEL_MARGIN_MM of the
-    point (a wire rides the wall; a coarse polyline cuts the bends), nearest relative to
-    that radius first; ("aorta", nan) when none does."""
+    """(vessel, mm along it) of a point (3,) mm: `vessel_classifier(anatomy)(point)`."""
+    return vessel_classifier(anatomy)(point)
+
+
+def vessel_classifier(anatomy):
+    """vessel(point (3,) mm) -> (vessel, mm along it): a phantom's (`phantoms.vessel_at`),
+    else the branch label (`regions.BRANCHES`, a polyline of 2+ points) whose polyline
+    passes within its local radius (at the polyline's vertex nearest along it) +
+    VESSEL_MARGIN_MM of the point (a wire rides the wall; a coarse polyline cuts the
+    bends), nearest relative to that radius first; ("aorta", nan) when none does. The
+    vertices' radii are measured once, here."""
     from navigator.anatomy.phantoms import PHANTOMS, vessel_at
     from navigator.anatomy.regions import BRANCHES, local_radius
 
     if anatomy.name in PHANTOMS and not anatomy.source:
-        return vessel_at(anatomy.name, point)
-    p = np.asarray(point, float).reshape(3)
-    best = (np.inf, "aorta", float("nan"))
+        return lambda point: vessel_at(anatomy.name, point)
+    branches = []
     for label in BRANCHES:
         P = np.asarray(anatomy.landmarks.get(label, ()), float).reshape(-1, 3)
-        if len(P) < 2:
-            continue
-        d, s, i = _nearest_on_polyline(p, P)
-        r = local_radius(anatomy, P[i])
-        r = r if np.isfinite(r) else 0.0
-        if d <= r + VESSEL_MARGIN_MM and d / max(r, 1e-9) < best[0]:
-            best = (d / max(r, 1e-9), label, s)
-    return best[1], best[2]
+        if len(P) >= 2:
+            r = np.array([local_radius(anatomy, q) for q in P])
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+            branches.append((label, P, np.where(np.isfinite(r), r, 0.0), arc))
 
+    def vessel(point) -> tuple[str, float]:
+        p = np.asarray(point, float).reshape(3)
+        best = (np.inf, "aorta", float("nan"))
+        for label, P, radii, arc in branches:
+            d, s = closest_on_polyline(p, P)
+            r = float(radii[int(np.argmin(np.abs(arc - s)))])
+            if d <= r + VESSEL_MARGIN_MM and d / max(r, 1e-9) < best[0]:
+                best = (d / max(r, 1e-9), label, s)
+        return best[1], best[2]
 
-def _nearest_on_polyline(p: np.ndarray, P: np.ndarray) -> tuple[float, float, int]:
-    """(distance mm, arc length mm from P[0], nearest vertex index) of p to polyline P."""
-    seg = P[1:] - P[:-1]
-    length = np.linalg.norm(seg, axis=1)
-    t = np.clip(np.einsum("ij,ij->i", p - P[:-1], seg) / np.maximum(length, 1e-12) ** 2, 0, 1)
-    q = P[:-1] + t[:, None] * seg
-    d = np.linalg.norm(q - p, axis=1)
-    j = int(np.argmin(d))
-    arc = float(np.sum(length[:j]) + t[j] * length[j])
-    return float(d[j]), arc, j + int(t[j] > 0.5)
+    return vessel
 
 
 def retry_grid(recording: str | Path, at_move: str, backs_mm, rolls_deg,
@@ -132,7 +133,7 @@ def retry_grid(recording: str | Path, at_move: str, backs_mm, rolls_deg,
     `advance_mm` alone (the catheter parked; `catheter_follows`: both) in steps of `step_mm`,
     each solved as the driver sends it. {"at": the tools' axes and tips then, "rows": [{"back_mm",
     "roll_deg", "vessel", "depth_mm", "goal_distance_mm", "in_goal", "catheter_vessel",
-    "tip_mm"}]}: where the true tips end (`vessel_of`; the goal ball of `app.goal_sphere`)."""
+    "tip_mm"}]}: where the true tips end (`vessel_classifier`; the goal ball of `app.goal_sphere`)."""
     from navigator.app import goal_sphere
     from navigator.recording import Recording, recorded_anatomy
     from navigator.robot.config import load_config
@@ -149,6 +150,7 @@ def retry_grid(recording: str | Path, at_move: str, backs_mm, rolls_deg,
                                                until=lambda e: e["seq"] == first["seq"])
     anatomy = recorded_anatomy(rec.session, rec.dir)
     centre, radius = goal_sphere(anatomy, rec.session.get("target", "RCCA"))
+    vessel = vessel_classifier(anatomy)
     decimals = load_config().decimals
     shape = frames[max(frames)] if frames else mech.update(_rounded(here, decimals, pre))
 
@@ -181,15 +183,15 @@ def retry_grid(recording: str | Path, at_move: str, backs_mm, rolls_deg,
                 on["catheter_insertion_mm"] += advance_mm
             end = drive(m, turned, on, steps(advance_mm, step_mm), end)
             tip = np.asarray(end.guidewire_tip, float)
-            vessel, depth = vessel_of(anatomy, tip)
+            name, depth = vessel(tip)
             d = float(np.linalg.norm(tip - centre))
-            rows.append({"back_mm": back, "roll_deg": roll, "vessel": vessel,
+            rows.append({"back_mm": back, "roll_deg": roll, "vessel": name,
                          "depth_mm": None if not np.isfinite(depth) else float(depth),
                          "goal_distance_mm": d, "in_goal": bool(d <= radius),
-                         "catheter_vessel": vessel_of(anatomy, end.catheter_tip)[0],
+                         "catheter_vessel": vessel(end.catheter_tip)[0],
                          "tip_mm": tip.round(3).tolist()})
     return {"recording": str(rec.dir), "at_move": first["move_id"],
             "at": {"axes": here, "tip_mm": np.asarray(shape.guidewire_tip).round(3).tolist(),
-                   "vessel": vessel_of(anatomy, shape.guidewire_tip)[0],
-                   "catheter_vessel": vessel_of(anatomy, shape.catheter_tip)[0]},
+                   "vessel": vessel(shape.guidewire_tip)[0],
+                   "catheter_vessel": vessel(shape.catheter_tip)[0]},
             "advance_mm": advance_mm, "catheter_follows": catheter_follows, "rows": rows}
