@@ -121,9 +121,16 @@ class LoopLimits:
     max_retries: int = 11          # retract-and-rotate attempts at one trouble spot
     max_blind_steps: int = 4       # steps in a row run open loop (tip not observable): hold
     max_looks: int = 2             # turns of the wire to show a tip hidden along the beam
+    max_hidden_retries: int = 1    # then retries (retract and rotate) while it stays unseen
+                                   # in the view, before the hold (vertebral LCCA 124, 170:
+                                   # the wire hooked back along the catheter)
     look_roll_deg: float = 90.0
     retract_mm: float = 8.0        # how far behind the last good node a retry pulls back
                                    # both tools (out of the wrong branch's ostium)
+    pull_back_only: bool = False   # a retry's pull-back never advances a tool (it aims at
+                                   # the last good step's axes less retract_mm, which can
+                                   # lie ahead of where a tool is: after a park the
+                                   # catheter's lie 50-96 mm ahead, classic LCCA 186)
     retract_step_mm: float = 5.0   # then further, this much at a time, while the tip is
     retract_max_mm: float = 40.0   # seen outside the route (at most this much further)
     max_rotation_step_deg: float = 90.0  # larger rotations are sent as several moves
@@ -194,6 +201,10 @@ class LoopLimits:
                                    # 120-240 deg, 25 mm of wire in 5 mm steps goes up the
                                    # BCA in seeds 0, 3, 13; in 10 mm steps, in 0 not)
     max_probes: int = 2            # per run
+    probe_reach_mm: float = 50.0   # only for an ostium at most this far along the route
+                                   # beyond the route node nearest the tip (stEVE RCCA: every
+                                   # probe that found the branch had it within 47 mm; 14 of
+                                   # 26 that did not, 56-200 mm away)
     wrong_branch_mm: float = 1.0   # a back-projected tip in a wrong branch (an avoid region)
                                    # this far outside the route's 3D corridor (vessel radius
                                    # + lumen_margin_mm) is off the route, though its image
@@ -275,6 +286,7 @@ class LoopState:
     window_arc_mm: float = float("nan")  # the tip's place along the route then (nan: closed)
     window_catheter_mm: float = float("nan")  # the catheter's insertion sent then (mm)
     looks: int = 0                 # wire turns since the tip was last seen
+    hidden_retries: int = 0        # retries since then, the looks spent
     blind_steps: int = 0           # steps in a row where the tip could not be observed
     lost_at_edge: int = 0          # 1: the tip was last seen near the image border
     commands: int = 0
@@ -630,6 +642,11 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                 return Decision("look", k, f"tip not seen for {lost_for:.2f} s: turn the wire "
                                 f"by {limits.look_roll_deg:g} deg to show its tip (look "
                                 f"{state.looks + 1} of {limits.max_looks})")
+            if (state.hidden_retries < limits.max_hidden_retries
+                    and state.retries < limits.max_retries):
+                return Decision("retry", k, f"tip not seen for {lost_for:.2f} s after "
+                                f"{state.looks} looks: retract and rotate (attempt "
+                                f"{state.retries + 1} of {limits.max_retries})")
             return Decision("hold", k, f"tip not seen for {lost_for:.2f} s "
                             f"(limit {limits.tip_lost_s} s)", stop=TIP_LOST)
         return Decision("continue", k, "tip not seen this frame; coasting")
@@ -943,6 +960,7 @@ class NavigationLoop:
         st = self.state
         return {"retries": st.retries, "replans": st.replans, "corrections": st.corrections,
                 "step_corrections": st.step_corrections, "looks": st.looks,
+                "hidden_retries": st.hidden_retries,
                 "blind_steps": st.blind_steps, "lost_at_edge": st.lost_at_edge,
                 "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm,
                 "catheter_follows": st.catheter_follows,
@@ -1055,7 +1073,7 @@ class NavigationLoop:
             if obs.found or not expect:
                 st.last_seen = now
             if obs.found:
-                st.looks = 0
+                st.looks = st.hidden_retries = 0
                 st.lost_at_edge = int(bool(self.near_edge(np.asarray(obs.tip_px, float))))
             elif obs.meta.get("at_border"):  # the segmenter saw the tools run into the edge
                 st.lost_at_edge = 1
@@ -1180,8 +1198,10 @@ class NavigationLoop:
                     arrival = None  # the catch-up came between that frame and the next
             elif dec.kind == "retry":
                 st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
+                hidden = not (obs.found or st.lost_at_edge) and st.looks >= lim.max_looks
+                st.hidden_retries += int(hidden)
                 if not (self._probe_due(obs) and self._probe()):
-                    self._retry(axes, self._wire_led(obs))
+                    self._retry(axes, self._wire_led(obs), sheathe=hidden)
                 arrival = None  # the retry's own moves came between that frame and the next
             elif dec.kind == "skip":
                 self._skip_to(dec.node)
@@ -1395,10 +1415,21 @@ class NavigationLoop:
 
     def _probe_due(self, obs: Observation) -> bool:
         """An ostium probe instead of this retry (`_gone_on` from probe_after_replans on):
-        probes left and an ostium ahead of the last good step (`_ostium_ahead`)."""
+        probes left and an ostium ahead of the last good step (`_ostium_ahead`), within
+        probe_reach_mm of the tip along the route."""
         lim = self.limits
-        return (self.state.probes < lim.max_probes
-                and self._gone_on(obs, lim.probe_after_replans) and self._ostium_ahead() > 0)
+        if self.state.probes >= lim.max_probes or not self._gone_on(obs, lim.probe_after_replans):
+            return False
+        j = self._ostium_ahead()
+        tip = np.asarray(obs.tip_mm, float)
+        return j > 0 and self._arc_to_node_mm(tip, j) <= lim.probe_reach_mm
+
+    def _arc_to_node_mm(self, p_mm: np.ndarray, j: int) -> float:
+        """mm along the route's node centres from the node nearest `p_mm` (3,) to node j
+        (negative: j lies behind it)."""
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(self.points, axis=0), axis=1))]
+        k = int(np.argmin(np.linalg.norm(self.points - p_mm, axis=1)))
+        return float(arc[j] - arc[k])
 
     def _ostium_ahead(self) -> int:
         """The first node from the last good step on whose radius is at most branch_narrow
@@ -1466,13 +1497,15 @@ class NavigationLoop:
                    tip_px=floats_or_none(obs.tip_px if obs.found else None), node=node)
         return node
 
-    def _retry(self, axes: dict, wire_led: bool = False) -> None:
+    def _retry(self, axes: dict, wire_led: bool = False, sheathe: bool = False) -> None:
         """Closed-loop roll search: pull both tools back `retract_mm` behind where the tip was
         last in the route (out of the wrong branch's ostium), turn both by the next offset of
         RETRY_ROLLS_DEG from the roll that failed, and advance again step by step, observing
         after each: the first roll whose tip stays in the route past the trouble step is kept
         (the retries count restarts there). Wire-led (`_wire_led`): pulled back lead_back_mm
-        further, and the catheter stays there while the wire advances."""
+        further, and the catheter stays there while the wire advances. `sheathe` (a tip
+        hidden after its looks): the wire is then drawn into the catheter before the turn,
+        which straightens a tip hooked back along it."""
         st, lim = self.state, self.limits
         st.catheter_parked_mm = float("nan")  # both tools are pulled back: it follows again
         # pulled back out of where it was aligned: the search turns from the roll before
@@ -1487,11 +1520,18 @@ class NavigationLoop:
         st.retries += 1
         g = st.good_step
         back = self._back_axes(axes, lim.lead_back_mm if wire_led else 0.0)
+        if lim.pull_back_only and st.last_axes is not None:
+            for a in ("guidewire_insertion_mm", "catheter_insertion_mm"):
+                back[a] = min(back[a], st.last_axes[a])
         self._emit("retry", attempt=st.retries, roll_offset_deg=st.roll_offset_deg,
                    back_to_step=g, retract_mm=lim.retract_mm, wire_led=wire_led)
         self._command(back, f"plan{st.replans}-retry{st.retries}-back-c{st.commands}", None)
         back = self._retract_into_route(back)
         turned = dict(back)  # then turn where the tools are free to turn
+        if sheathe and back["guidewire_insertion_mm"] > back["catheter_insertion_mm"]:
+            turned["guidewire_insertion_mm"] = back["catheter_insertion_mm"]
+            self._command(turned, f"plan{st.replans}-retry{st.retries}-sheathe-c{st.commands}",
+                          None)
         j = g if g >= 0 else st.step
         ref = target_axes(self.steps[max(j, 0)], st)
         turned["guidewire_rotation_deg"] = ref["guidewire_rotation_deg"]

@@ -18,6 +18,7 @@ MODES = {
     "closed-wire-led": (True, "steered", {"lead_after_replans": 1}),
     "closed-probe": (True, "steered", {"probe_after_replans": 1}),  # ostium probes
     "closed-probe-early": (True, "steered", {"probe_after_replans": 0}),
+    "closed-pull-back-only": (True, "steered", {"pull_back_only": True}),  # retries never push
     "closed-one-plane": (True, "steered", {}, {"twin_plane_b_deg": None}),  # no second plane
     "closed-biplane": (True, "steered", {}, {"twin_biplane_tracking": True}),  # every tip 3D
     "open-steered": (False, "steered", {"align_mm": math.inf}),

@@ -148,8 +148,8 @@ def replay_cmd(
 def bench_loop_cmd(
     seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
     first_seed: int = typer.Option(0, "--first-seed", min=0,
-                                   help="The first seed (0-5 tuned, 6-191 used; "
-                                        "held out: 192 on)."),
+                                   help="The first seed (0-5 tuned, 6-197 used; "
+                                        "held out: 198 on)."),
     anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies",
                                   help="Comma-separated phantoms or mesh paths (a mesh "
                                        "takes MESH.mrk.json beside it)."),
@@ -165,7 +165,9 @@ def bench_loop_cmd(
                                    "closed-wire-led (wire-led retries once a roll search "
                                    "is spent), closed-probe-early / closed-probe "
                                    "(ostium probes from the first retry / after a "
-                                   "replan), closed-one-plane (the twin without its "
+                                   "replan), closed-pull-back-only (a retry's "
+                                   "pull-back never advances a tool), "
+                                   "closed-one-plane (the twin without its "
                                    "biplane's second plane), closed-biplane (every tip "
                                    "triangulated from both planes), open-steered, "
                                    "open-paper."),

@@ -219,3 +219,25 @@ def test_parked_a_further_stall_first_brings_the_catheter_up_over_the_held_wire(
         assert wire == pytest.approx(moves[i - 1].guidewire_insertion_mm)
         assert moves[i].catheter_insertion_mm > moves[i - 1].catheter_insertion_mm
         assert moves[i].catheter_insertion_mm <= wire - 20.0 + 1e-9
+
+
+@pytest.mark.parametrize("only", [False, True])
+def test_with_pull_back_only_a_retry_after_a_park_never_advances_a_tool(only):
+    """A retry aims both tools at the last good step's axes less retract_mm; after a park
+    (the catheter left 30 mm behind the wire) those lie ahead of the catheter, and the
+    pull-back would push it 13 mm on. With pull_back_only neither tool advances."""
+    clock, robot = Clock(), FakeRobot()
+    loop = L.NavigationLoop(robot, TipFollowsInsertion(robot, clock), following_plan(), project,
+                            MM_PER_PX, at_goal=lambda m, p: False,
+                            limits=L.LoopLimits(pull_back_only=only), clock=clock)
+    st = loop.state
+    st.last_axes = dict(dict.fromkeys(L.AXES, 0.0), guidewire_insertion_mm=35.0,
+                        catheter_insertion_mm=5.0)
+    st.good_step, st.step, st.catheter_parked_mm = 8, 9, 5.0
+    loop._retry(L.target_axes(loop.steps[9], st))
+    back = next(m for mid, m in robot.moves if "-back-" in mid)
+    assert back.guidewire_insertion_mm == pytest.approx(36.0 - 8.0)
+    if only:
+        assert back.catheter_insertion_mm <= 5.0
+    else:
+        assert back.catheter_insertion_mm == pytest.approx(26.0 - 8.0)

@@ -98,3 +98,23 @@ def test_probes_wait_for_their_replans_and_a_probe_that_finds_no_turn_gives_way_
         loop.run()
         assert not any(e["type"] == "probe" for e in events)
         assert any(e["type"] == "retry" for e in events)
+
+
+def test_a_probe_waits_for_an_ostium_within_its_reach_of_the_tip():
+    """probe_reach_mm: the ostium (the route's radius drop at z = 20 mm) must lie at most
+    that far along the route beyond the node nearest the tip; a tip 4 mm past it is in
+    reach of any probe."""
+    loop, _robot, _events = probing_loop(150.0, probe_after_replans=0, probe_reach_mm=15.0)
+
+    def seen_at(z_mm, x_mm=3.0):
+        tip = np.array([x_mm, 0.0, z_mm])
+        return L.Observation(0.0, True, project(tip)[0], tip, 1, 0.0)
+
+    j = loop._ostium_ahead()
+    assert loop.points[j][2] == pytest.approx(OSTIUM_Z)
+    assert loop._arc_to_node_mm(np.array([3.0, 0.0, 0.0]), j) == pytest.approx(OSTIUM_Z)
+    assert not loop._probe_due(seen_at(0.0))    # 20 mm short of it
+    assert loop._probe_due(seen_at(8.0))        # 12 mm short
+    assert loop._probe_due(seen_at(24.0))       # past it
+    loop.state.probes = loop.limits.max_probes
+    assert not loop._probe_due(seen_at(8.0))    # none left

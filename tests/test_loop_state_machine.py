@@ -217,11 +217,53 @@ def test_no_wire_is_sent_beyond_the_routes_full_insertion_plus_max_overfeed_mm()
 
 
 def test_tip_lost_longer_than_limit_holds_with_reason():
+    """A tip that stays hidden in the view: two looks (turns in place), then one retry
+    (max_hidden_retries), then the hold."""
     clock, robot = Clock(), FakeRobot()
     obs = TipFollowsInsertion(robot, clock, visible=lambda i: i < 2)
     out = make_loop(robot, obs, clock, tip_lost_s=0.5).run()
     assert out.stop == L.TIP_LOST and robot.held
     assert "not seen" in out.reason
+    acts = [d for d in out.decisions if d["kind"] != "continue"]
+    assert [d["kind"] for d in acts] == ["look", "look", "retry", "hold"]
+    assert "after 2 looks: retract and rotate" in acts[2]["reason"]
+    out = make_loop(robot, TipFollowsInsertion(robot, clock, visible=lambda i: i < 2), clock,
+                    tip_lost_s=0.5, max_hidden_retries=0).run()
+    assert [d["kind"] for d in out.decisions if d["kind"] != "continue"] == ["look", "look", "hold"]
+
+
+def test_a_tip_hidden_after_its_looks_is_drawn_into_the_catheter_and_found_again():
+    """Hidden past 20 mm (the wire hooked back along the catheter) until the wire is drawn
+    into the catheter: the hidden-tip retry pulls both tools back, sheathes the wire,
+    turns and re-advances, the tip shows again, and the run reaches the goal; the count
+    restarts once the tip is seen."""
+    clock, robot = Clock(), RollRobot()
+    plan = straight_plan(n=11)
+    plan["execution"] = {"follow_gap_mm": 6.0}
+    for st in plan["steps"]:
+        st["absolute"]["catheter_insertion_mm"] = max(
+            0.0, st["absolute"]["guidewire_insertion_mm"] - 6.0)
+
+    class HookedUntilSheathed(TipFollowsInsertion):
+        def observe(self, after):
+            sheathed = any(m.guidewire_insertion_mm <= m.catheter_insertion_mm
+                           and m.guidewire_insertion_mm > 0 for _mid, m in robot.moves)
+            self.visible = lambda i: robot.insertion <= 20.0 or sheathed
+            return super().observe(after)
+
+    loop = make_loop(robot, HookedUntilSheathed(robot, clock), clock, plan=plan,
+                     tip_lost_s=0.3)
+    out = loop.run()
+    assert out.stop == L.GOAL
+    acts = [d["kind"] for d in out.decisions if d["kind"] not in ("continue", "correct")]
+    assert acts[:3] == ["look", "look", "retry"]
+    ids = [mid for mid, _m in robot.moves]
+    sheathe = next(i for i, mid in enumerate(ids) if "-sheathe-" in mid)
+    back, sheathed = robot.moves[sheathe - 1][1], robot.moves[sheathe][1]
+    assert "-back" in ids[sheathe - 1] and "-turn-" in ids[sheathe + 1]
+    assert sheathed.guidewire_insertion_mm == pytest.approx(back.catheter_insertion_mm)
+    assert sheathed.catheter_insertion_mm == back.catheter_insertion_mm
+    assert loop.state.hidden_retries == 0
 
 
 def test_the_queued_logging_is_done_while_the_loop_coasts_on_a_missed_tip():
@@ -607,8 +649,8 @@ def test_roll_found_at_one_trouble_spot_is_the_base_of_the_next_search():
     seen = []
     orig = loop._retry
 
-    def spy(axes, *wire_led):
-        orig(axes, *wire_led)
+    def spy(axes, *args, **kwargs):
+        orig(axes, *args, **kwargs)
         seen.append((loop.state.search_base_deg, loop.state.roll_offset_deg))
 
     loop._retry = spy
