@@ -265,6 +265,8 @@ class Decision:
     node: int = -1                 # skip: the node the tip has reached
     lag_mm: float = float("nan")   # the along-path lag as observed (correct: before the gain)
     stall_mm: float = 0.0          # retry on a stalled tip: inserted without advancing it
+    sheathe: bool = False          # retry on a tip hidden after its looks: the wire drawn
+                                   # into the catheter before the turn
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -646,7 +648,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
                     and state.retries < limits.max_retries):
                 return Decision("retry", k, f"tip not seen for {lost_for:.2f} s after "
                                 f"{state.looks} looks: retract and rotate (attempt "
-                                f"{state.retries + 1} of {limits.max_retries})")
+                                f"{state.retries + 1} of {limits.max_retries})", sheathe=True)
             return Decision("hold", k, f"tip not seen for {lost_for:.2f} s "
                             f"(limit {limits.tip_lost_s} s)", stop=TIP_LOST)
         return Decision("continue", k, "tip not seen this frame; coasting")
@@ -1198,10 +1200,9 @@ class NavigationLoop:
                     arrival = None  # the catch-up came between that frame and the next
             elif dec.kind == "retry":
                 st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
-                hidden = not (obs.found or st.lost_at_edge) and st.looks >= lim.max_looks
-                st.hidden_retries += int(hidden)
+                st.hidden_retries += int(dec.sheathe)
                 if not (self._probe_due(obs) and self._probe()):
-                    self._retry(axes, self._wire_led(obs), sheathe=hidden)
+                    self._retry(axes, self._wire_led(obs), sheathe=dec.sheathe)
                 arrival = None  # the retry's own moves came between that frame and the next
             elif dec.kind == "skip":
                 self._skip_to(dec.node)
