@@ -117,6 +117,7 @@ class RunResult:
             "steps": o.steps_executed,
             "corrections": o.corrections, "replans": o.replans, "commands": o.commands,
             "aligns": sum(d["kind"] == "align" for d in o.decisions), "catch_ups": o.catch_ups,
+            "slack_pulls": o.slack_pulls,
             "duration_s": round(o.duration_s, 3), "frames": self.frames,
             "latency_ms_median": round(float(np.median(lat)), 2) if lat.size else None,
             "latency_ms_max": round(float(lat.max()), 2) if lat.size else None,

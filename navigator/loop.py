@@ -44,10 +44,12 @@ alone goes on (park; both pushed together bow into the arch), and goes on again 
 further stall there (a retry's pull-back lets the buckled wire spring the tip back out of
 the target vessel), the catheter first brought up park_catch_up_mm over the held wire
 while its tip is seen in the route's last vessel (the wire pushed alone drags it back
-out; from the aorta, pushed, it loops there), max_catch_ups times per run. At most
-max_blind_steps steps in a row run without seeing the tip. A wire the segmenter sees folded
-back on itself (obs.meta["folded"]: its path ends at the fold's apex) is retried at once,
-and held once the retries are spent. A tip on schedule in a narrow
+out; from the aorta, pushed, it loops there), max_catch_ups times per run, and the wire
+alone pulled back the length it was fed there without advancing the tip, at most
+park_slack_mm (out of its buckle in the arch; off by default), max_slack_pulls times per
+run. At most max_blind_steps steps in a row run without seeing the tip. A wire the
+segmenter sees folded back on itself (obs.meta["folded"]: its path ends at the fold's apex)
+is retried at once, and held once the retries are spent. A tip on schedule in a narrow
 vessel (radius <= align_radius_mm) but more than align_mm across the route from the step's
 planned wall contact (the paper's tracking error) is aligned: both tools are turned in
 place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll that brought
@@ -179,6 +181,11 @@ class LoopLimits:
                                    # 116 and vertebral LCCA 114 lost, README)
     max_catch_ups: int = 1         # catch-ups per run: each pulls the wire's tip back
                                    # 5-10 mm on the twin
+    park_slack_mm: float = 0.0     # at a further stall, parked, the wire alone is first
+                                   # pulled back what it was fed there without advancing
+                                   # the tip, at most this far (0: never; `_pull_slack`),
+    max_slack_pulls: int = 2       # this many times per run (20 mm: classic LCCA 116 and
+                                   # held-out 170 gained, 130, 201 and 202 lost; README)
     lead_after_replans: int | None = None  # None: never. From this many replans on (a
                                    # roll search spent), a retry with the tip off the route
                                    # in no wrong branch is wire-led: both tools pulled back
@@ -309,6 +316,7 @@ class LoopState:
     align_offset_deg: float = 0.0  # the part of roll_offset_deg the alignments turned
     step_aligns: int = 0           # ... at the current step
     catch_ups: int = 0             # the parked catheter brought up over the held wire
+    slack_pulls: int = 0           # the parked wire pulled back out of its buckle
     probes: int = 0                # ostium probes made (`_probe`)
     second_looks: int = 0          # the second plane asked so far
     refuted_px: np.ndarray | None = None  # where the tip was when it refuted a goal (px)
@@ -321,7 +329,7 @@ def floats_or_none(v) -> list[float] | None:
 
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
 LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up", "take_back",
-               "watch", "second_view", "probe_check")
+               "slack", "watch", "second_view", "probe_check")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
@@ -718,7 +726,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
             if to_end <= limits.park_within_mm:
                 return Decision("park", k, f"{stall}, {to_end:.1f} mm before the route's end: "
                                 "the catheter stays, the wire alone goes on", dev, short,
-                                lag_mm=short)
+                                lag_mm=short, stall_mm=min(buckled, state.feed_mm))
         # only wire fed can be taken back: a tip seen behind where the window opened (the
         # advance negative) gives back all of it, no more (the steps would end behind the start)
         return Decision("retry", k, f"{stall}: retract and rotate (attempt {state.retries + 1}"
@@ -880,6 +888,7 @@ class Outcome:
     replan_ms: list[float]
     commands: int = 0              # moves sent (split parts, retries and corrections included)
     catch_ups: int = 0             # parked catheter brought up over the held wire
+    slack_pulls: int = 0           # parked wire pulled back out of its buckle
 
     @property
     def success(self) -> bool:
@@ -967,7 +976,7 @@ class NavigationLoop:
                 "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm,
                 "catheter_follows": st.catheter_follows,
                 "catheter_parked_mm": st.catheter_parked_mm, "aligns": st.aligns,
-                "step_aligns": st.step_aligns}
+                "step_aligns": st.step_aligns, "slack_pulls": st.slack_pulls}
 
     def _emit(self, kind: str, **data) -> None:
         self.sink({"type": kind, "t": self.clock(), **data})
@@ -1004,7 +1013,7 @@ class NavigationLoop:
         return Outcome(stop, reason, self.state.step, self.state.corrections,
                        self.state.replans, self.decisions, self.wall() - w0,
                        self.latencies_ms, self.replan_ms, self.state.commands,
-                       self.state.catch_ups)
+                       self.state.catch_ups, self.state.slack_pulls)
 
     def _command(self, axes: dict, move_id: str, arrival: float | None,
                  watch: bool = False) -> dict:
@@ -1196,7 +1205,7 @@ class NavigationLoop:
             elif dec.kind == "look":
                 self._look(axes)  # the next pass sends the same step, turned
             elif dec.kind == "park":  # from this step on the wire alone goes on
-                if self._park(obs, sent):
+                if self._park(obs, sent, dec.stall_mm):
                     arrival = None  # the catch-up came between that frame and the next
             elif dec.kind == "retry":
                 st.insertion_offset_mm -= dec.stall_mm  # take back what only buckled the wire
@@ -1253,21 +1262,24 @@ class NavigationLoop:
             st.feed_mm = 0.0
             st.window_catheter_mm = float(st.last_axes["catheter_insertion_mm"])
 
-    def _park(self, obs: Observation, sent: dict) -> bool:
+    def _park(self, obs: Observation, sent: dict, stall_mm: float) -> bool:
         """Park the following catheter (`_take_back_slack`: where it was sent when the tip was
         last on schedule, at most its insertion in `sent`, the axes of the step that
         stalled). Parked already, with its tip seen in `obs` catch_up_depth_mm into the
         route's last vessel, it first catches up park_catch_up_mm over the held wire
-        (`_catch_up`); True when it moved either way. On the twin a catheter pushed from the
-        aorta loops there and pulls the wire back (classic LCCA 2 and 4: the tip from 94 to
-        78 mm into the LCCA, and out of the view)."""
+        (`_catch_up`), and the wire's `stall_mm` (mm fed without advancing the tip) is
+        pulled back (`_pull_slack`); True when a tool moved. On the twin a catheter pushed
+        from the aorta loops there and pulls the wire back (classic LCCA 2 and 4: the tip
+        from 94 to 78 mm into the LCCA, and out of the view)."""
         st = self.state
         moved, depth = False, self._catheter_depth_mm(obs)
         if not np.isfinite(st.catheter_parked_mm):
             moved = self._take_back_slack(sent)
-        elif (depth >= self.limits.catch_up_depth_mm
-              and st.catch_ups < self.limits.max_catch_ups):
-            moved = self._catch_up(self.limits.park_catch_up_mm)
+        else:
+            if (depth >= self.limits.catch_up_depth_mm
+                    and st.catch_ups < self.limits.max_catch_ups):
+                moved = self._catch_up(self.limits.park_catch_up_mm)
+            moved = self._pull_slack(stall_mm) or moved
         self._emit("park", catheter_insertion_mm=st.catheter_parked_mm,
                    catheter_depth_mm=depth if np.isfinite(depth) else None)
         return moved
@@ -1313,6 +1325,30 @@ class NavigationLoop:
         st.catheter_parked_mm = cath
         st.catch_ups += 1
         self._move_parked_catheter("catch_up")
+        return True
+
+    def _pull_slack(self, stall_mm: float) -> bool:
+        """Pull the parked wire back `stall_mm` (at most park_slack_mm, never nearer the
+        parked catheter than twice the plan's follow gap), the catheter held, and look
+        ("slack"); the steps go on from there. True when it moved. On the twin the wire
+        pushed on alone against its stalled tip buckles in the arch and drags the parked
+        catheter out of the target vessel (classic LCCA 116: its tip held 38 mm short of the
+        goal while 100 mm more wire went in); pulled back 20 mm first, then pushed, it
+        reached the goal from that state (`navigator whatif`)."""
+        st, lim = self.state, self.limits
+        here = dict(st.last_axes)
+        room = here["guidewire_insertion_mm"] - st.catheter_parked_mm - 2.0 * self.follow_gap_mm
+        slack = min(stall_mm, lim.park_slack_mm, room)
+        if st.slack_pulls >= lim.max_slack_pulls or slack < 0.5:
+            return False
+        st.slack_pulls += 1
+        st.insertion_offset_mm -= slack
+        wire = here["guidewire_insertion_mm"] - slack
+        self._command(dict(here, guidewire_insertion_mm=wire),
+                      f"plan{st.replans}-slack-c{st.commands}", None)
+        seen = self.observer.observe(after=self.clock())
+        self._emit("slack", frame_index=seen.frame_index, guidewire_insertion_mm=wire,
+                   slack_mm=slack, tip_px=floats_or_none(seen.tip_px if seen.found else None))
         return True
 
     def _move_parked_catheter(self, event: str) -> None:

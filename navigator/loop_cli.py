@@ -148,8 +148,8 @@ def replay_cmd(
 def bench_loop_cmd(
     seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
     first_seed: int = typer.Option(0, "--first-seed", min=0,
-                                   help="The first seed (0-5 tuned, 6-197 used; "
-                                        "held out: 198 on)."),
+                                   help="The first seed (0-5 tuned, 6-209 used; "
+                                        "held out: 210 on)."),
     anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies",
                                   help="Comma-separated phantoms or mesh paths (a mesh "
                                        "takes MESH.mrk.json beside it)."),
@@ -167,6 +167,8 @@ def bench_loop_cmd(
                                    "(ostium probes from the first retry / after a "
                                    "replan), closed-pull-back-only (a retry's "
                                    "pull-back never advances a tool), "
+                                   "closed-park-slack (a parked wire pulled back out "
+                                   "of its buckle at a further stall), "
                                    "closed-one-plane (the twin without its "
                                    "biplane's second plane), closed-biplane (every tip "
                                    "triangulated from both planes), open-steered, "

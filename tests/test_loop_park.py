@@ -241,3 +241,51 @@ def test_with_pull_back_only_a_retry_after_a_park_never_advances_a_tool(only):
         assert back.catheter_insertion_mm <= 5.0
     else:
         assert back.catheter_insertion_mm == pytest.approx(26.0 - 8.0)
+
+
+class CaughtUntilPulledRobot(BucklingRobot):
+    """Past 30 mm the wire alone does not move the tip (its buckle takes the feed) until the
+    wire is pulled back on its own, the catheter held; then the tip moves with it again."""
+
+    def __init__(self):
+        super().__init__(stuck_mm=30.0)
+        self.caught = True
+
+    def move(self, target, move_id):
+        alone_back = (target.guidewire_insertion_mm < self.wire - 1e-9
+                      and abs(target.catheter_insertion_mm - self.cath) < 1e-9)
+        super().move(target, move_id)
+        self.caught = self.caught and not alone_back
+        if self.caught:
+            self.tip = min(self.tip, 30.0)
+        self.insertion = self.tip
+
+
+@pytest.mark.parametrize("slack_mm", [0.0, 20.0])
+def test_parked_a_further_stall_pulls_the_wire_out_of_its_buckle_first(slack_mm):
+    """Classic LCCA 116 on the twin: parked, the wire alone pushed 100 mm on against a tip
+    held 38 mm short of the goal, until the overfeed limit. From its second park, the wire
+    pulled back 20 mm, then pushed, reached the goal (`navigator whatif`). With
+    park_slack_mm the wire is pulled back its stall (at most that far), the catheter held,
+    at most max_slack_pulls times; without, the loop holds at the overfeed limit."""
+    clock, robot = Clock(), CaughtUntilPulledRobot()
+    events = []
+    loop = L.NavigationLoop(
+        robot, TipFollowsInsertion(robot, clock), following_plan(), project, MM_PER_PX,
+        at_goal=lambda tip_mm, tip_px: tip_mm is not None and tip_mm[2] >= 37.5,
+        limits=L.LoopLimits(stall_mm=6.0, park_within_mm=40.0, max_overfeed_mm=30.0,
+                            park_slack_mm=slack_mm, max_steps=200), clock=clock,
+        sink=lambda e: events.append(e))
+    out = loop.run()
+    pulls = [i for i, (mid, _m) in enumerate(robot.moves) if "slack" in mid]
+    assert len(pulls) == out.slack_pulls == sum(e["type"] == "slack" for e in events)
+    if slack_mm == 0.0:
+        assert out.stop == L.OVERFEED and pulls == []
+        return
+    assert out.stop == L.GOAL and 1 <= len(pulls) <= loop.limits.max_slack_pulls
+    moves = [m[1] for m in robot.moves]
+    for i in pulls:  # the wire alone back, at most park_slack_mm, the catheter held
+        back = moves[i - 1].guidewire_insertion_mm - moves[i].guidewire_insertion_mm
+        assert 0.5 <= back <= slack_mm + 1e-9
+        assert moves[i].catheter_insertion_mm == moves[i - 1].catheter_insertion_mm
+        assert moves[i].guidewire_insertion_mm - moves[i].catheter_insertion_mm >= 20.0 - 1e-9
