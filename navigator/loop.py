@@ -515,6 +515,11 @@ def tip_arc_mm(path_px: np.ndarray, k: int, lag_mm: float, mm_per_px: float) -> 
     return float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum()) * mm_per_px - lag_mm
 
 
+def cumulative_arc(points: np.ndarray) -> np.ndarray:
+    """(N,) arc length along a polyline (N, D) from its first point, in its units."""
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+
+
 def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
     """The node (index) the tip's image has reached: the last node at or behind the tip's
     place along the projected path, searched from k - 1 to k + SHORTFALL_WINDOW."""
@@ -524,7 +529,7 @@ def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
     if len(sub) < 2:
         return k
     _d, s_tip = closest_on_polyline(np.asarray(tip_px, float), sub)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(sub, axis=0), axis=1))])
+    s = cumulative_arc(sub)
     return i0 + int(np.searchsorted(s, s_tip + 1e-9, side="right")) - 1
 
 
@@ -1295,7 +1300,7 @@ class NavigationLoop:
         st.catheter_parked_mm = cath
         if cath >= stalled - 0.5:
             return False
-        self._move_parked_catheter("take_back")
+        self._move_and_look("take_back", {"catheter_insertion_mm": st.catheter_parked_mm})
         return True
 
     def _catheter_depth_mm(self, obs: Observation) -> float:
@@ -1324,7 +1329,7 @@ class NavigationLoop:
             return False
         st.catheter_parked_mm = cath
         st.catch_ups += 1
-        self._move_parked_catheter("catch_up")
+        self._move_and_look("catch_up", {"catheter_insertion_mm": st.catheter_parked_mm})
         return True
 
     def _pull_slack(self, stall_mm: float) -> bool:
@@ -1336,30 +1341,25 @@ class NavigationLoop:
         goal while 100 mm more wire went in); pulled back 20 mm first, then pushed, it
         reached the goal from that state (`navigator whatif`)."""
         st, lim = self.state, self.limits
-        here = dict(st.last_axes)
-        room = here["guidewire_insertion_mm"] - st.catheter_parked_mm - 2.0 * self.follow_gap_mm
+        wire = st.last_axes["guidewire_insertion_mm"]
+        room = wire - st.catheter_parked_mm - 2.0 * self.follow_gap_mm
         slack = min(stall_mm, lim.park_slack_mm, room)
         if st.slack_pulls >= lim.max_slack_pulls or slack < 0.5:
             return False
         st.slack_pulls += 1
         st.insertion_offset_mm -= slack
-        wire = here["guidewire_insertion_mm"] - slack
-        self._command(dict(here, guidewire_insertion_mm=wire),
-                      f"plan{st.replans}-slack-c{st.commands}", None)
-        seen = self.observer.observe(after=self.clock())
-        self._emit("slack", frame_index=seen.frame_index, guidewire_insertion_mm=wire,
-                   slack_mm=slack, tip_px=floats_or_none(seen.tip_px if seen.found else None))
+        self._move_and_look("slack", {"guidewire_insertion_mm": wire - slack}, slack_mm=slack)
         return True
 
-    def _move_parked_catheter(self, event: str) -> None:
-        """Send the catheter to catheter_parked_mm, the wire held where it was last sent, as
-        a move of its own, and look: logged as `event` (a LOOK_EVENTS entry)."""
+    def _move_and_look(self, event: str, changed: dict, **data) -> None:
+        """Send the axes last sent with `changed` (AXES keys, mm / deg) as a move of its own,
+        the other axes held, and look: logged as `event` (a LOOK_EVENTS entry) with
+        `changed` and `data`."""
         st = self.state
-        cath = st.catheter_parked_mm
-        self._command(dict(st.last_axes, catheter_insertion_mm=cath),
+        self._command(dict(st.last_axes, **changed),
                       f"plan{st.replans}-{event.replace('_', '-')}-c{st.commands}", None)
         seen = self.observer.observe(after=self.clock())
-        self._emit(event, frame_index=seen.frame_index, catheter_insertion_mm=cath,
+        self._emit(event, frame_index=seen.frame_index, **changed, **data,
                    tip_px=floats_or_none(seen.tip_px if seen.found else None))
 
     def _look(self, axes: dict) -> None:
@@ -1464,7 +1464,7 @@ class NavigationLoop:
     def _arc_to_node_mm(self, p_mm: np.ndarray, j: int) -> float:
         """mm along the route's node centres from the node nearest `p_mm` (3,) to node j
         (negative: j lies behind it)."""
-        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(self.points, axis=0), axis=1))]
+        arc = cumulative_arc(self.points)
         k = int(np.argmin(np.linalg.norm(self.points - p_mm, axis=1)))
         return float(arc[j] - arc[k])
 
