@@ -117,7 +117,7 @@ class RunResult:
             "steps": o.steps_executed,
             "corrections": o.corrections, "replans": o.replans, "commands": o.commands,
             "aligns": sum(d["kind"] == "align" for d in o.decisions), "catch_ups": o.catch_ups,
-            "slack_pulls": o.slack_pulls,
+            "slack_pulls": o.slack_pulls, "aims": o.aims,
             "duration_s": round(o.duration_s, 3), "frames": self.frames,
             "latency_ms_median": round(float(np.median(lat)), 2) if lat.size else None,
             "latency_ms_max": round(float(lat.max()), 2) if lat.size else None,
@@ -295,6 +295,7 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
                "true_tip_mm": floats_or_none(truth)}  # logged only: no decision reads it
         if not seen["found"]:
             return out
+        out["tip_direction"] = floats_or_none(tip_direction(obs, seen, view))
         d = float(np.linalg.norm(seen["tip_mm"] - c))
         verdict = ("goal" if d <= max(1.0, radius - margin_mm) else
                    "not_goal" if d > radius + refuted_mm else "unsure")
@@ -302,6 +303,30 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
                 "goal_distance_mm": d}
 
     return second_view
+
+
+def tip_direction(obs, seen: dict, view) -> np.ndarray | None:
+    """(3,) anatomy unit: the wire tip's direction triangulated from its image directions in
+    the main plane (`obs.meta["tip_direction"]`) and the second (`seen`, a `SecondView`
+    report); None where either plane has none or the two do not fix it."""
+    from navigator.registration import triangulate_direction
+
+    d_a, d_b = obs.meta.get("tip_direction"), seen.get("tip_direction_b")
+    if d_a is None or d_b is None:
+        return None
+    u = triangulate_direction(obs.tip_px, d_a, view.carm_a, seen["tip_px_b"], d_b,
+                              view.carm_b, view.registration)
+    return u if np.all(np.isfinite(u)) else None
+
+
+def shared_ostium_of(anatomy, target: str):
+    """`phantoms.shared_ostium` of a built-in phantom (the loop's aim there); None for a
+    mesh (its branches' ostia are not known)."""
+    from navigator.anatomy.phantoms import PHANTOMS, shared_ostium
+
+    if anatomy.name not in PHANTOMS or not anatomy.source.startswith(f"phantom:{anatomy.name}:"):
+        return None
+    return shared_ostium(anatomy.name, target)
 
 
 def in_detector(carm, px, margin_px: float) -> np.ndarray:
@@ -951,7 +976,8 @@ def run_navigation(cfg: RunConfig, progress=None) -> RunResult:
                               node_radius=lambda pts: node_radii(anatomy, pts), clock=clock,
                               in_wrong_branch=wrong_branch_checker(anatomy, cfg.target),
                               idle=lambda: (sinks.drain(), collector.step()),
-                              near_edge=near_edge(carm), second_view=second_view)
+                              near_edge=near_edge(carm), second_view=second_view,
+                              shared_ostium=shared_ostium_of(anatomy, cfg.target))
         loop_ref.append(loop)
         say(f"executing {len(exec_plan['steps'])} steps "
             f"({'closed' if cfg.closed_loop else 'open'} loop, {cfg.rotation} rotation)")

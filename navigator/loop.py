@@ -64,6 +64,11 @@ clamped to the start configuration before it is sent, split into moves of bounde
 and never sent twice in a row; move ids are unique. A plan step sent as several moves has
 the tip looked at between them (watch_steps): once it is seen off the route, or run into
 the image border, the rest of the step is not sent and the step is decided from there.
+Before an ostium the route's branch shares with another (`shared_ostium`; bovine: the BCA
+and the LCCA, which part out of one view's plane), a tip seen aim_near_mm to aim_far_mm
+from it has the roll aimed with the second view: both tools turned through AIM_ROLLS_DEG,
+the tip's direction triangulated after each turn, the roll kept whose tip points most into
+the route's branch rather than the other (`_aim`), once per approach, max_aims per run.
 """
 
 from __future__ import annotations
@@ -238,6 +243,19 @@ class LoopLimits:
                                    # end, and not inside the goal by its margin, is moved
                                    # that way (`goal_lag_correction_mm`) instead of being
                                    # claimed or left
+    aim_far_mm: float = 24.0       # a tip seen (triangulated) between aim_near_mm and this
+    aim_near_mm: float = 17.0      # far from an ostium the route's branch shares with
+                                   # another (bovine: BCA and LCCA), before it: both tools
+                                   # are turned through AIM_ROLLS_DEG and kept at the roll
+                                   # whose tip points most into the route's branch rather
+                                   # than the other (`_aim`; the twin's replays: nearer, no
+                                   # roll enters the LCCA; farther, the tip falls into the
+                                   # LSA)
+    max_aims: int = 4              # per run; once per approach (a retry or replan re-arms)
+    aim_keep_mm: float = 24.0      # after an aim, no alignment turns a tip seen this close
+                                   # to the shared ostium (the turns threw a tip just in the
+                                   # LCCA back out; 36 mm, the branch's first 15 mm, gained
+                                   # bovine LCCA 103 and lost 44 and 202: README)
 
     def __post_init__(self) -> None:
         if not 0 < self.correct_mm <= self.replan_mm <= self.max_deviation_mm:
@@ -317,6 +335,10 @@ class LoopState:
     step_aligns: int = 0           # ... at the current step
     catch_ups: int = 0             # the parked catheter brought up over the held wire
     slack_pulls: int = 0           # the parked wire pulled back out of its buckle
+    aims: int = 0                  # roll sweeps aimed at a shared ostium (`_aim`)
+    aim_armed: bool = True         # an aim is due on this approach to the ostium
+    near_aim: bool = False         # the tip seen within aim_keep_mm of the shared ostium
+                                   # after an aim: the aimed roll is kept (no alignment)
     probes: int = 0                # ostium probes made (`_probe`)
     second_looks: int = 0          # the second plane asked so far
     refuted_px: np.ndarray | None = None  # where the tip was when it refuted a goal (px)
@@ -329,10 +351,12 @@ def floats_or_none(v) -> list[float] | None:
 
 # the events the loop logs on a fresh frame it looked at (what a replay must solve for)
 LOOK_EVENTS = ("decision", "retract_check", "align_check", "look_again", "catch_up", "take_back",
-               "slack", "watch", "second_view", "probe_check")
+               "slack", "watch", "second_view", "probe_check", "aim_check")
 # roll offsets (deg, both tools, from the roll that failed) tried one after the other when
 # the tip leaves the route: nearest first, then the whole turn
 RETRY_ROLLS_DEG = (15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
+# roll offsets (deg, both tools, from the present roll) an aim at a shared ostium looks at
+AIM_ROLLS_DEG = tuple(float(a) for a in range(30, 360, 30))
 CATHETER_LEAD_MM, LEAD_AFTER_RETRIES = 6.0, 4
 PROBE_ROLLS_DEG = tuple(float(r) for r in range(0, 360, 30))  # an ostium probe's turns
 # roll offsets (deg, both tools, from the present roll) an alignment looks at, in order
@@ -518,6 +542,12 @@ def tip_arc_mm(path_px: np.ndarray, k: int, lag_mm: float, mm_per_px: float) -> 
 def cumulative_arc(points: np.ndarray) -> np.ndarray:
     """(N,) arc length along a polyline (N, D) from its first point, in its units."""
     return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+
+
+def short_way(roll_deg: float, from_deg: float) -> float:
+    """deg: `roll_deg` or a whole turn either side of it, whichever is nearest `from_deg`
+    (the tools turn on to a chosen roll the short way round)."""
+    return min((roll_deg + w for w in (-360.0, 0.0, 360.0)), key=lambda o: abs(o - from_deg))
 
 
 def node_reached(tip_px: np.ndarray, path_px: np.ndarray, k: int) -> int:
@@ -763,7 +793,7 @@ def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
         r_k = float(np.atleast_1d(radius_mm)[min(k, np.size(radius_mm) - 1)])
         beside = limits.align_mm < off <= 2.0 * r_k + limits.lumen_margin_mm  # on the far wall
         if (beside and r_k <= limits.align_radius_mm and state.step_aligns == 0
-                and state.aligns < limits.max_aligns):
+                and state.aligns < limits.max_aligns and not state.near_aim):
             return Decision("align", k, f"tip {off:.2f} mm beside the planned wall contact of "
                             f"node {k} (limit {limits.align_mm} mm): turn onto that wall",
                             dev, short)
@@ -894,6 +924,7 @@ class Outcome:
     commands: int = 0              # moves sent (split parts, retries and corrections included)
     catch_ups: int = 0             # parked catheter brought up over the held wire
     slack_pulls: int = 0           # parked wire pulled back out of its buckle
+    aims: int = 0                  # roll sweeps aimed at a shared ostium
 
     @property
     def success(self) -> bool:
@@ -922,7 +953,9 @@ class NavigationLoop:
     steps run out, the second plane is asked whether the tip is at the goal after all.
     Where its triangulated tip ("tip_mm") lies short of or past the goal's centre
     ("goal_mm") along the route, the wire is moved that way first
-    (`goal_lag_correction_mm`).
+    (`goal_lag_correction_mm`). shared_ostium: (point (3,), route_dir (3,), other_dirs
+    (K, 3)) mm / unit, an ostium the route's branch shares with K others
+    (`phantoms.shared_ostium`): with a second view, the roll is aimed before it (`_aim`).
     """
 
     def __init__(self, robot, observer: Observer, plan, project: Callable,
@@ -935,8 +968,10 @@ class NavigationLoop:
                  idle: Callable[[], None] | None = None,
                  near_edge: Callable[[np.ndarray], bool] | None = None,
                  in_wrong_branch: Callable[[np.ndarray], bool] | None = None,
-                 second_view: Callable[[Observation], dict] | None = None):
+                 second_view: Callable[[Observation], dict] | None = None,
+                 shared_ostium: tuple | None = None):
         self.idle = idle or (lambda: None)
+        self.shared_ostium = shared_ostium
         self.second_view = second_view
         self.in_wrong_branch = in_wrong_branch or (lambda tip_mm: False)
         self.near_edge = near_edge or (lambda px: False)
@@ -981,7 +1016,8 @@ class NavigationLoop:
                 "feed_mm": st.feed_mm, "window_arc_mm": st.window_arc_mm,
                 "catheter_follows": st.catheter_follows,
                 "catheter_parked_mm": st.catheter_parked_mm, "aligns": st.aligns,
-                "step_aligns": st.step_aligns, "slack_pulls": st.slack_pulls}
+                "step_aligns": st.step_aligns, "slack_pulls": st.slack_pulls,
+                "near_aim": st.near_aim}
 
     def _emit(self, kind: str, **data) -> None:
         self.sink({"type": kind, "t": self.clock(), **data})
@@ -1018,7 +1054,7 @@ class NavigationLoop:
         return Outcome(stop, reason, self.state.step, self.state.corrections,
                        self.state.replans, self.decisions, self.wall() - w0,
                        self.latencies_ms, self.replan_ms, self.state.commands,
-                       self.state.catch_ups, self.state.slack_pulls)
+                       self.state.catch_ups, self.state.slack_pulls, self.state.aims)
 
     def _command(self, axes: dict, move_id: str, arrival: float | None,
                  watch: bool = False) -> dict:
@@ -1103,6 +1139,7 @@ class NavigationLoop:
                            state=self._counters(), observable=False)
                 return obs, dec
             st.blind_steps = 0
+            st.near_aim = bool(st.aims and obs.found and self._ostium_mm(obs) <= lim.aim_keep_mm)
             at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
             refuted = at_goal and self._refuted_here(obs)
             wrong = (wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
@@ -1204,6 +1241,8 @@ class NavigationLoop:
                     st.good_step = st.step
                 st.step += 1
                 st.step_corrections = st.step_aligns = 0
+                if self._aim_due(obs) and self._aim(obs):
+                    arrival = None
             elif dec.kind == "align":  # the next pass sends the same step at the roll found
                 self._align(obs, k)
                 arrival = None
@@ -1380,33 +1419,120 @@ class NavigationLoop:
         st = self.state
         st.aligns += 1
         st.step_aligns += 1
-        here = dict(st.last_axes)
-        errors = {0.0: self._contact_error(obs.tip_px, k)}
         base = st.roll_offset_deg
-        sign = 1.0 if base <= 0 else -1.0  # sweep toward no offset: the tools unwind
-        offsets = [sign * o for o in ALIGN_ROLLS_DEG]
-        for off in offsets:
-            turned = dict(here)
-            turned["guidewire_rotation_deg"] += off
-            if st.catheter_follows:
-                turned["catheter_rotation_deg"] += off
-            self._command(turned, f"plan{st.replans}-align{st.aligns}-r{off:g}-c{st.commands}",
-                          None)
+
+        def look(off: float) -> float:
             seen = self.observer.observe(after=self.clock())
             tip = seen.tip_px if seen.found else None
-            errors[off] = self._contact_error(tip, k)
+            error = self._contact_error(tip, k)
             self._emit("align_check", frame_index=seen.frame_index, roll_offset_deg=off,
-                       tip_px=floats_or_none(tip),
-                       contact_error_mm=errors[off])
+                       tip_px=floats_or_none(tip), contact_error_mm=error)
+            return error
+
+        errors = {0.0: self._contact_error(obs.tip_px, k),
+                  **self._turn_through(ALIGN_ROLLS_DEG, f"align{st.aligns}", look)}
         best = min(errors, key=lambda o: errors[o])
         if not errors[best] <= ALIGN_GAIN * errors[0.0]:  # no clear gain: keep the roll it had
             best = 0.0
-        last = offsets[-1]  # turn on to the chosen roll the short way round
-        turn = min((best + w for w in (-360.0, 0.0, 360.0)), key=lambda o: abs(o - last))
+        turn = short_way(best, list(errors)[-1])
         st.roll_offset_deg = wrap_roll(base + turn)
         st.align_offset_deg += turn
         self._emit("align", attempt=st.aligns, node=k, roll_offset_deg=st.roll_offset_deg,
                    turned_deg=best, errors_mm={f"{o:g}": e for o, e in errors.items()})
+
+    def _turn_through(self, rolls_deg, tag: str, look: Callable[[float], float]) -> dict:
+        """Turn both tools (the catheter when it follows) in place from the last target
+        through each of `rolls_deg`, signed toward a zero roll offset (the tools unwind),
+        calling look(offset) after each turn: {offset: what it returned}, in turn order."""
+        st = self.state
+        here = dict(st.last_axes)
+        sign = 1.0 if st.roll_offset_deg <= 0 else -1.0
+        out = {}
+        for off in (sign * o for o in rolls_deg):
+            turned = dict(here)
+            turned["guidewire_rotation_deg"] += off
+            if st.catheter_follows:
+                turned["catheter_rotation_deg"] += off
+            self._command(turned, f"plan{st.replans}-{tag}-r{off:g}-c{st.commands}", None)
+            out[off] = look(off)
+        return out
+
+    def _aim_due(self, obs: Observation) -> bool:
+        """An aim at the shared ostium is armed, aims are left, a second view is there, and
+        the tip is seen within aim_far_mm of the ostium, in the lumen of the route's parent
+        vessel (its nodes wider than branch_narrow times the first's) and in no wrong
+        branch: it has not entered a branch yet."""
+        st, lim = self.state, self.limits
+        if (self.shared_ostium is None or self.second_view is None or not st.aim_armed
+                or st.aims >= lim.max_aims or not obs.found or obs.tip_mm is None):
+            return False
+        tip = np.asarray(obs.tip_mm, float)
+        r = np.asarray(self.radii, float)
+        wide = r > lim.branch_narrow * r[0]  # the route's parent vessel (the aorta)
+        in_parent = np.any(wide & (np.linalg.norm(self.points - tip, axis=1)
+                                   <= r + lim.lumen_margin_mm))
+        return bool(in_parent and not self.in_wrong_branch(tip)
+                    and self._ostium_mm(obs) <= lim.aim_far_mm)
+
+    def _ostium_mm(self, obs: Observation) -> float:
+        """mm from the back-projected tip to the shared ostium (inf: none, or no tip)."""
+        if self.shared_ostium is None or obs.tip_mm is None:
+            return math.inf
+        return float(np.linalg.norm(np.asarray(obs.tip_mm, float) - self.shared_ostium[0]))
+
+    def _aim_score(self, seen: dict) -> float:
+        """How much more the triangulated tip direction points along the route's branch
+        than along the nearest other branch sharing its ostium (-inf: no direction)."""
+        d = seen.get("tip_direction")
+        if not seen.get("found") or d is None:
+            return -math.inf
+        d = np.asarray(d, float)
+        _point, route_dir, others = self.shared_ostium
+        return float(d @ np.asarray(route_dir, float)
+                     - np.max(np.asarray(others, float).reshape(-1, 3) @ d))
+
+    def _aim(self, obs: Observation) -> bool:
+        """Aim the roll before a shared ostium (one view cannot tell branches that part out
+        of its plane): with the tip triangulated aim_near_mm to aim_far_mm from the
+        ostium, turn both tools in place through AIM_ROLLS_DEG, triangulating the tip's
+        direction after each turn ("aim_check"), and keep the roll whose tip points most
+        into the route's branch (`_aim_score`; "aim"). False where the second view puts
+        the tip outside that window (nothing moved; the aim stays armed)."""
+        st, lim = self.state, self.limits
+        seen = self.second_view(obs)
+        tip = seen.get("tip_mm") if seen.get("found") else None
+        gap = (math.inf if tip is None else
+               float(np.linalg.norm(np.asarray(tip, float) - self.shared_ostium[0])))
+        if not lim.aim_near_mm <= gap <= lim.aim_far_mm:
+            self._emit("aim_skipped", frame_index=obs.frame_index, ostium_mm=gap)
+            return False
+        st.aims += 1
+        st.aim_armed = False
+        here, base = dict(st.last_axes), st.roll_offset_deg
+
+        def look(off: float) -> float:
+            seen_a = self.observer.observe(after=self.clock())
+            seen_b = self.second_view(seen_a) if seen_a.found else {"found": False}
+            score = self._aim_score(seen_b)
+            self._emit("aim_check", frame_index=seen_a.frame_index, roll_offset_deg=off,
+                       tip_px=floats_or_none(seen_a.tip_px if seen_a.found else None),
+                       tip_mm=seen_b.get("tip_mm"), tip_direction=seen_b.get("tip_direction"),
+                       score=score)
+            return score
+
+        scores = {0.0: self._aim_score(seen),
+                  **self._turn_through(AIM_ROLLS_DEG, f"aim{st.aims}", look)}
+        best = max(scores, key=lambda o: scores[o])
+        turn = short_way(best, list(scores)[-1])
+        here["guidewire_rotation_deg"] += turn
+        if st.catheter_follows:
+            here["catheter_rotation_deg"] += turn
+        self._command(here, f"plan{st.replans}-aim{st.aims}-c{st.commands}", None)
+        st.roll_offset_deg = wrap_roll(base + turn)
+        self._emit("aim", attempt=st.aims, ostium_mm=gap, turned_deg=best,
+                   roll_offset_deg=st.roll_offset_deg,
+                   scores={f"{o:g}": v for o, v in scores.items()})
+        return True
 
     def _contact_error(self, tip_px, k: int) -> float:
         """`beside_contact_mm` of a tip (2,) px at node k (inf: unseen)."""
@@ -1555,6 +1681,7 @@ class NavigationLoop:
             st.search_base_deg + RETRY_ROLLS_DEG[st.retries % len(RETRY_ROLLS_DEG)])
         st.catheter_lead_mm = CATHETER_LEAD_MM if st.retries >= LEAD_AFTER_RETRIES else 0.0
         st.retries += 1
+        st.aim_armed = True  # pulled back: the tip comes to the ostium again
         g = st.good_step
         back = self._back_axes(axes, lim.lead_back_mm if wire_led else 0.0)
         if lim.pull_back_only and st.last_axes is not None:
@@ -1719,6 +1846,7 @@ class NavigationLoop:
             st.base["catheter_rotation_deg"] -= st.roll_offset_deg
         st.step = 0
         st.step_corrections = 0
+        st.aim_armed = True
         keep = self._steps_behind(old, new, old_base, good) if self.limits.splice else 0
         if keep > 0:  # the route behind stays the loop's: see splice_plan
             shift = {a: old_base[a] - st.base[a] for a in AXES}

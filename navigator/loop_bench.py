@@ -20,6 +20,7 @@ MODES = {
     "closed-probe-early": (True, "steered", {"probe_after_replans": 0}),
     "closed-pull-back-only": (True, "steered", {"pull_back_only": True}),  # retries never push
     "closed-park-slack": (True, "steered", {"park_slack_mm": 20.0}),  # parked wire unbuckled
+    "closed-no-aim": (True, "steered", {"max_aims": 0}),  # no roll aimed at a shared ostium
     "closed-one-plane": (True, "steered", {}, {"twin_plane_b_deg": None}),  # no second plane
     "closed-biplane": (True, "steered", {}, {"twin_biplane_tracking": True}),  # every tip 3D
     "open-steered": (False, "steered", {"align_mm": math.inf}),
@@ -69,7 +70,7 @@ def one_run(anatomy: str, target: str, seed: int, mode: str, out: str,
     an = run_analysis([rec], out=rec / "analysis").summary["pooled"]
     row.update({k: s[k] for k in ("stop", "true_success", "true_success_faces", "duration_s",
                                   "corrections", "replans", "aligns",
-                                  "catch_ups", "slack_pulls", "commands",
+                                  "catch_ups", "slack_pulls", "aims", "commands",
                                   "latency_ms_median", "latency_ms_max", "replan_ms_max",
                                   "latency_over_budget",
                                   "true_tip_error_mm_max", "steps", "frames")})

@@ -169,6 +169,8 @@ def bench_loop_cmd(
                                    "pull-back never advances a tool), "
                                    "closed-park-slack (a parked wire pulled back out "
                                    "of its buckle at a further stall), "
+                                   "closed-no-aim (no roll aimed with the second "
+                                   "plane before a shared ostium), "
                                    "closed-one-plane (the twin without its "
                                    "biplane's second plane), closed-biplane (every tip "
                                    "triangulated from both planes), open-steered, "

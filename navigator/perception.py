@@ -129,6 +129,7 @@ class Perception:
                                  "reason": det.reason, "at_border": det.reason.startswith(AT_BORDER),
                                  "folded": det.reason.startswith(FOLDED),
                                  "catheter_tip_px": det.catheter_tip_px,
+                                 "tip_direction": det.tip_direction if det.found else None,
                                  "tip_from": None if not found else
                                  ("wire" if det.found else "catheter_end")})
 
@@ -177,7 +178,8 @@ class SecondView:
         (3,) mm, the second plane's prior), triangulated with the second plane's next
         frame no older than `at` (s: the main plane's frame time; the planes' sources on
         one clock, or files recorded together): {"found", "reason", "tip_mm" (3,) anatomy
-        mm, "tip_px_b" (2,) px, "gap_mm", "frame_index", "truth"}."""
+        mm, "tip_px_b" (2,) px, "tip_direction_b" (2,) unit, "gap_mm", "frame_index",
+        "truth"}."""
         from navigator.imaging.sources import SourceEvent
 
         item = self.source.read()
@@ -209,7 +211,8 @@ class SecondView:
         if not det.found:
             return {**out, "reason": f"second plane: no wire ({det.reason})"}
         p, gap = triangulate(tip_px, self.carm_a, det.tip_px, self.carm_b, self.registration)
-        out.update(tip_px_b=np.asarray(det.tip_px, float), gap_mm=gap)
+        out.update(tip_px_b=np.asarray(det.tip_px, float), gap_mm=gap,
+                   tip_direction_b=np.asarray(det.tip_direction, float))
         if not gap <= self.max_gap_mm:
             return {**out, "reason": f"the planes' rays pass {gap:.1f} mm apart (limit "
                                      f"{self.max_gap_mm:g} mm): they see different points"}

@@ -373,3 +373,28 @@ def triangulate(px_a, carm_a: CArm, px_b, carm_b: CArm,
     t = (float(d2 @ w0) - b * float(d1 @ w0)) / denom
     p1, p2 = o1 + s * d1, o2 + t * d2
     return registration.to_anatomy(0.5 * (p1 + p2))[0], float(np.linalg.norm(p1 - p2))
+
+
+def triangulate_direction(px_a, dir_a, carm_a: CArm, px_b, dir_b, carm_b: CArm,
+                          registration: Registration, reach_px: float = 10.0) -> np.ndarray:
+    """(3,) anatomy unit vector: the 3D direction of a line (the wire's tip) seen through
+    pixel `px_a` along image direction `dir_a` (2,) in view A and `px_b` along `dir_b` in
+    view B (a biplane's planes, one registration): the two planes each view's image line
+    spans with its source meet in it; signed as the views see it. nan where the planes
+    are (nearly) one."""
+    normals, image_dirs = [], []
+    for px, d, carm in ((px_a, dir_a, carm_a), (px_b, dir_b, carm_b)):
+        px = np.asarray(px, float)
+        _, r1 = carm.pixel_ray(px)
+        _, r2 = carm.pixel_ray(px + reach_px * np.asarray(d, float))
+        normals.append(np.cross(r1, r2))
+        image_dirs.append(r2 - r1)  # world: the image direction, at unit depth
+    u = np.cross(*normals)
+    norm = float(np.linalg.norm(u))
+    scale = float(np.linalg.norm(normals[0]) * np.linalg.norm(normals[1]))
+    if not norm > 1e-6 * scale:
+        return np.full(3, np.nan)
+    u /= norm
+    s = max((float(u @ w) for w in image_dirs), key=abs)  # the view that sees it longer
+    return (np.sign(s) or 1.0) * u @ registration.R
+

@@ -300,6 +300,36 @@ def vessel_at(kind: str, point) -> tuple[str, float]:
     return best[1], best[2]
 
 
+SHARED_OSTIUM_MM = 2.0  # arch branches whose centerlines start this close share an ostium
+
+
+def shared_ostium(kind: str, target: str, near_mm: float = 3.0, far_mm: float = 15.0):
+    """(point (3,), target_dir (3,), other_dirs (K, 3)) mm / unit: where the arch branch on
+    the way to `target` ("LCCA" or "RCCA") leaves the aorta through one ostium with K >= 1
+    other arch branches (bovine: the BCA and the LCCA), and each branch's initial direction
+    (its centerline from near_mm to far_mm); None where no other branch shares it."""
+    vs = {v.name: v for v in _vessels_cached(kind)}
+    name = target.upper()
+    while vs[name].parent not in (None, "aorta"):
+        name = vs[name].parent
+
+    def start(v):
+        return v.points[v.head]
+
+    def direction(v):
+        p = v.points[v.head:]
+        s = _arclength(p)
+        d = p[np.searchsorted(s, far_mm)] - p[np.searchsorted(s, near_mm)]
+        return d / np.linalg.norm(d)
+
+    mine = vs[name]
+    others = [v for v in vs.values() if v.parent == "aorta" and v.name != name
+              and np.linalg.norm(start(v) - start(mine)) <= SHARED_OSTIUM_MM]
+    if not others:
+        return None
+    return start(mine).copy(), direction(mine), np.array([direction(v) for v in others])
+
+
 def branch_takeoff(kind: str) -> dict[str, tuple[float, float]]:
     """branch -> (alpha_deg, radius_mm): takeoff angle (module docstring) and branch radius."""
     vs = {v.name: v for v in _vessels_cached(kind)}
