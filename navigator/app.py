@@ -280,8 +280,9 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
     mmpp_b = float(view.carm_b.mm_per_px_at_isocentre)
 
     def second_view(obs, frame_b=None) -> dict:
-        seen = (view.look(obs.tip_px, obs.tip_mm, at=obs.timestamp) if frame_b is None
-                else view.judge(frame_b, obs.tip_px, obs.tip_mm))
+        d_a = obs.meta.get("tip_direction")
+        seen = (view.look(obs.tip_px, obs.tip_mm, at=obs.timestamp, tip_direction=d_a)
+                if frame_b is None else view.judge(frame_b, obs.tip_px, obs.tip_mm, d_a))
         truth = (seen.get("truth") or {}).get("guidewire_tip")
         px_b = seen.get("tip_px_b")
         off_b = (None if px_b is None else
@@ -295,7 +296,7 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
                "true_tip_mm": floats_or_none(truth)}  # logged only: no decision reads it
         if not seen["found"]:
             return out
-        out["tip_direction"] = floats_or_none(tip_direction(obs, seen, view))
+        out["tip_direction"] = floats_or_none(seen.get("tip_direction"))
         d = float(np.linalg.norm(seen["tip_mm"] - c))
         verdict = ("goal" if d <= max(1.0, radius - margin_mm) else
                    "not_goal" if d > radius + refuted_mm else "unsure")
@@ -303,20 +304,6 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
                 "goal_distance_mm": d}
 
     return second_view
-
-
-def tip_direction(obs, seen: dict, view) -> np.ndarray | None:
-    """(3,) anatomy unit: the wire tip's direction triangulated from its image directions in
-    the main plane (`obs.meta["tip_direction"]`) and the second (`seen`, a `SecondView`
-    report); None where either plane has none or the two do not fix it."""
-    from navigator.registration import triangulate_direction
-
-    d_a, d_b = obs.meta.get("tip_direction"), seen.get("tip_direction_b")
-    if d_a is None or d_b is None:
-        return None
-    u = triangulate_direction(obs.tip_px, d_a, view.carm_a, seen["tip_px_b"], d_b,
-                              view.carm_b, view.registration)
-    return u if np.all(np.isfinite(u)) else None
 
 
 def shared_ostium_of(anatomy, target: str):

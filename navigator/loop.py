@@ -1139,7 +1139,8 @@ class NavigationLoop:
                            state=self._counters(), observable=False)
                 return obs, dec
             st.blind_steps = 0
-            st.near_aim = bool(st.aims and obs.found and self._ostium_mm(obs) <= lim.aim_keep_mm)
+            st.near_aim = bool(st.aims and obs.found
+                               and self._ostium_mm(obs.tip_mm) <= lim.aim_keep_mm)
             at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
             refuted = at_goal and self._refuted_here(obs)
             wrong = (wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
@@ -1472,13 +1473,13 @@ class NavigationLoop:
         in_parent = np.any(wide & (np.linalg.norm(self.points - tip, axis=1)
                                    <= r + lim.lumen_margin_mm))
         return bool(in_parent and not self.in_wrong_branch(tip)
-                    and self._ostium_mm(obs) <= lim.aim_far_mm)
+                    and self._ostium_mm(tip) <= lim.aim_far_mm)
 
-    def _ostium_mm(self, obs: Observation) -> float:
-        """mm from the back-projected tip to the shared ostium (inf: none, or no tip)."""
-        if self.shared_ostium is None or obs.tip_mm is None:
+    def _ostium_mm(self, tip_mm) -> float:
+        """mm from a tip (3,) mm to the shared ostium (inf: none, or no tip)."""
+        if self.shared_ostium is None or tip_mm is None:
             return math.inf
-        return float(np.linalg.norm(np.asarray(obs.tip_mm, float) - self.shared_ostium[0]))
+        return float(np.linalg.norm(np.asarray(tip_mm, float) - self.shared_ostium[0]))
 
     def _aim_score(self, seen: dict) -> float:
         """How much more the triangulated tip direction points along the route's branch
@@ -1500,9 +1501,7 @@ class NavigationLoop:
         the tip outside that window (nothing moved; the aim stays armed)."""
         st, lim = self.state, self.limits
         seen = self.second_view(obs)
-        tip = seen.get("tip_mm") if seen.get("found") else None
-        gap = (math.inf if tip is None else
-               float(np.linalg.norm(np.asarray(tip, float) - self.shared_ostium[0])))
+        gap = self._ostium_mm(seen.get("tip_mm") if seen.get("found") else None)
         if not lim.aim_near_mm <= gap <= lim.aim_far_mm:
             self._emit("aim_skipped", frame_index=obs.frame_index, ostium_mm=gap)
             return False

@@ -173,13 +173,14 @@ class SecondView:
         self.session: dict = {}
         self.on_frame: Callable | None = None
 
-    def look(self, tip_px, tip_mm=None, at: float = -math.inf) -> dict:
+    def look(self, tip_px, tip_mm=None, at: float = -math.inf, tip_direction=None) -> dict:
         """The tip seen at `tip_px` (2,) px in the main plane (back-projected to `tip_mm`
         (3,) mm, the second plane's prior), triangulated with the second plane's next
         frame no older than `at` (s: the main plane's frame time; the planes' sources on
         one clock, or files recorded together): {"found", "reason", "tip_mm" (3,) anatomy
-        mm, "tip_px_b" (2,) px, "tip_direction_b" (2,) unit, "gap_mm", "frame_index",
-        "truth"}."""
+        mm, "tip_px_b" (2,) px, "gap_mm", "frame_index", "truth"}, and with the main
+        plane's image direction of the tip `tip_direction` (2,), "tip_direction" (3,)
+        anatomy unit (None where the two planes do not fix it)."""
         from navigator.imaging.sources import SourceEvent
 
         item = self.source.read()
@@ -190,13 +191,13 @@ class SecondView:
         else:
             return {"found": False, "reason": f"second plane: {MAX_SYNC_READS} frames read, "
                                               f"all older than the main plane's ({at:.3f} s)"}
-        return self.judge(item, tip_px, tip_mm)
+        return self.judge(item, tip_px, tip_mm, tip_direction)
 
-    def judge(self, item, tip_px, tip_mm=None) -> dict:
+    def judge(self, item, tip_px, tip_mm=None, tip_direction=None) -> dict:
         """`look` on a frame (or SourceEvent) of the second plane read already."""
         from navigator.imaging.segment import segment_wire
         from navigator.imaging.sources import SourceEvent
-        from navigator.registration import triangulate
+        from navigator.registration import triangulate, triangulate_direction
 
         if isinstance(item, SourceEvent):
             return {"found": False, "reason": f"second plane: {item.kind} {item.message}"}
@@ -211,9 +212,12 @@ class SecondView:
         if not det.found:
             return {**out, "reason": f"second plane: no wire ({det.reason})"}
         p, gap = triangulate(tip_px, self.carm_a, det.tip_px, self.carm_b, self.registration)
-        out.update(tip_px_b=np.asarray(det.tip_px, float), gap_mm=gap,
-                   tip_direction_b=np.asarray(det.tip_direction, float))
+        out.update(tip_px_b=np.asarray(det.tip_px, float), gap_mm=gap)
         if not gap <= self.max_gap_mm:
             return {**out, "reason": f"the planes' rays pass {gap:.1f} mm apart (limit "
                                      f"{self.max_gap_mm:g} mm): they see different points"}
-        return {**out, "found": True, "reason": "", "tip_mm": p}
+        u = (None if tip_direction is None else
+             triangulate_direction(tip_px, tip_direction, self.carm_a, det.tip_px,
+                                   det.tip_direction, self.carm_b, self.registration))
+        u = u if u is not None and np.all(np.isfinite(u)) else None
+        return {**out, "found": True, "reason": "", "tip_mm": p, "tip_direction": u}

@@ -266,7 +266,7 @@ def test_the_checker_judges_the_triangulated_tip_against_the_goal_ball(planes):
     side = np.cross(b.basis[2], [0.0, 0.0, 1.0])  # across plane B's image
 
     def verdict(**seen):
-        def look(px, mm, at):
+        def look(px, mm, at, tip_direction=None):
             return {"found": True, "reason": "", "gap_mm": 0.1, **seen}
         return second_view_checker(classic, "RCCA", FakeView(b, reg, look))(obs)
 
