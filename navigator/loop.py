@@ -56,7 +56,8 @@ place through ALIGN_ROLLS_DEG, the tip looked at after each turn, and the roll t
 it nearest the contact is kept if it halves the distance (the paper's rotations, eq.
 wire_rotation, are angles of incidence, not the direction the pre-bent tip points to in
 the vessel); a retry takes that turn back before its roll search. A tip in the goal region
-(`at_goal`) is at the goal only within goal_mm of the route's end along the projected
+(`at_goal`; the wire's own tip, not the catheter's end seen in its place: `goal_seen`)
+is at the goal only within goal_mm of the route's end along the projected
 route (a target running along the beam projects a tip short of it inside its ball), or
 once goal_stall_mm more wire has been fed there than it advanced (the wall holds it short;
 pushed on, it springs past the goal); else its lag is corrected on. Every target is
@@ -639,6 +640,14 @@ def target_vessel_node(radii_mm, narrow: float) -> int:
     return int(drops[-1]) + 1 if len(drops) else 0
 
 
+def goal_seen(obs: Observation, at_goal: Callable) -> bool:
+    """The wire's own tip seen in the goal region (`at_goal`): not the catheter's end that
+    perception puts in its place when only the catheter is seen (its jump back reads as
+    wire held in the goal; vertebral RCCA 217 claimed a goal 8 mm from the true tip)."""
+    return bool(obs.found and obs.meta.get("tip_from") != "catheter_end"
+                and at_goal(obs.tip_mm, obs.tip_px))
+
+
 def decide(obs: Observation, expected_px: np.ndarray, expected_mm: np.ndarray,
            points: np.ndarray, k: int, mm_per_px: float, limits: LoopLimits,
            state: LoopState, now: float, at_goal: bool, last_step: bool,
@@ -1141,7 +1150,7 @@ class NavigationLoop:
             st.blind_steps = 0
             st.near_aim = bool(st.aims and obs.found
                                and self._ostium_mm(obs.tip_mm) <= lim.aim_keep_mm)
-            at_goal = bool(obs.found and self.at_goal(obs.tip_mm, obs.tip_px))
+            at_goal = goal_seen(obs, self.at_goal)
             refuted = at_goal and self._refuted_here(obs)
             wrong = (wrong_branch_excess_mm(obs.tip_mm, self.in_wrong_branch, self.points,
                                             self.radii, lim) if obs.found else float("nan"))

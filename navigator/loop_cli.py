@@ -148,8 +148,8 @@ def replay_cmd(
 def bench_loop_cmd(
     seeds: int = typer.Option(2, "--seeds", help="Seeds per anatomy-target pair."),
     first_seed: int = typer.Option(0, "--first-seed", min=0,
-                                   help="The first seed (0-5 tuned, 6-221 used; "
-                                        "held out: 222 on)."),
+                                   help="The first seed (0-5 tuned, 6-227 used; "
+                                        "held out: 228 on)."),
     anatomies: str = typer.Option("classic,bovine,vertebral", "--anatomies",
                                   help="Comma-separated phantoms or mesh paths (a mesh "
                                        "takes MESH.mrk.json beside it)."),

@@ -17,6 +17,7 @@ from navigator.loop import (
     decide,
     decide_blind,
     goal_lag_correction,
+    goal_seen,
     node_centres,
     node_points,
     node_radii_of,
@@ -198,8 +199,8 @@ def replay(recording: str | Path, realtime: bool = False, rrd: str | Path | None
             exp_px = np.asarray(ev.get("expected_px") or pts_px[k])
             look = looks.get((obs.frame_index, "confirm"), {})
             # a goal the second plane refuted before, with the tip still there, is none
-            goal = bool(obs.found and at_goal(obs.tip_mm, obs.tip_px)
-                        and not (ev.get("goal_refuted", False) and not look))
+            goal = (goal_seen(obs, at_goal)
+                    and not (ev.get("goal_refuted", False) and not look))
             if ev.get("end_look"):  # the steps ran out: the second plane's look moved the wire
                 end_look = looks.get((obs.frame_index, "end"), {})
                 got = (goal_lag_correction(end_look, k, want["reason"].split(";")[0], pts, limits)

@@ -1,6 +1,7 @@
 """The closed-loop state machine against a fake robot and a scripted observer."""
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -192,6 +193,46 @@ def test_a_tip_held_short_in_the_goal_region_is_at_the_goal_once_goal_stall_mm_i
     assert out_off.stop == L.STEPS_EXHAUSTED  # the final corrections all spent on it
     assert out_off.corrections == L.LoopLimits().final_corrections
     assert robot_off.insertion > robot.insertion + 10.0
+
+
+class StandInAtTheEnd(TipFollowsInsertion):
+    """The tip follows the insertion; once the wire is in by `from_mm`, perception reports a
+    stand-in at `at_z` mm (meta tip_from `tip_from`: "catheter_end" where only the
+    catheter's end was seen, "wire" where the wire's own tip was)."""
+
+    def __init__(self, robot, clock, from_mm, at_z, tip_from):
+        super().__init__(robot, clock)
+        self.from_mm, self.at_z, self.tip_from = from_mm, at_z, tip_from
+
+    def observe(self, after):
+        obs = super().observe(after)
+        if self.robot.insertion < self.from_mm:
+            return obs
+        tip = np.array([0.0, 0.0, self.at_z])
+        return L.Observation(obs.timestamp, True, project(tip)[0], tip, obs.frame_index,
+                             obs.arrival, meta={"tip_from": self.tip_from})
+
+
+def test_a_goal_is_claimed_on_the_wires_own_tip_never_on_the_catheters_end_in_its_place():
+    """Vertebral RCCA 217 (held-out 216-221) claimed a goal on a frame where only the
+    catheter was seen and its end stood in for the tip, 8 mm behind the true tip: the
+    goal region holds that end, but the goal needs the wire's tip seen there."""
+    def run(tip_from):
+        clock, robot = Clock(), FakeRobot()
+        loop = make_loop(robot, StandInAtTheEnd(robot, clock, 16.0, 15.0, tip_from), clock)
+        loop.at_goal = lambda tip_mm, tip_px: abs(tip_mm[2] - 16.0) <= 5.0
+        return loop.run(), [d["kind"] for d in loop.decisions]
+
+    out, kinds = run("wire")
+    assert out.stop == L.GOAL and kinds[-1] == "goal"  # 1 mm short of the end (goal_mm 2)
+    out, kinds = run("catheter_end")
+    assert out.stop == L.STEPS_EXHAUSTED and "goal" not in kinds
+    at_goal = lambda tip_mm, tip_px: True
+    obs = L.Observation(0.0, True, np.zeros(2), np.zeros(3), meta={"tip_from": "catheter_end"})
+    assert not L.goal_seen(obs, at_goal)
+    assert L.goal_seen(replace(obs, meta={"tip_from": "wire"}), at_goal)
+    assert L.goal_seen(replace(obs, meta={}), at_goal)  # observers that do not say
+    assert not L.goal_seen(replace(obs, found=False), at_goal)
 
 
 def test_insertion_slip_is_corrected_by_extra_insertion_and_reaches_goal():
