@@ -643,7 +643,7 @@ def target_vessel_node(radii_mm, narrow: float) -> int:
 def goal_seen(obs: Observation, at_goal: Callable) -> bool:
     """The wire's own tip seen in the goal region (`at_goal`): not the catheter's end that
     perception puts in its place when only the catheter is seen (its jump back reads as
-    wire held in the goal; vertebral RCCA 217 claimed a goal 8 mm from the true tip)."""
+    wire held in the goal: held-out vertebral RCCA 217's false goal)."""
     return bool(obs.found and obs.meta.get("tip_from") != "catheter_end"
                 and at_goal(obs.tip_mm, obs.tip_px))
 

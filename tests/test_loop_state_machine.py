@@ -215,7 +215,7 @@ class StandInAtTheEnd(TipFollowsInsertion):
 
 def test_a_goal_is_claimed_on_the_wires_own_tip_never_on_the_catheters_end_in_its_place():
     """Vertebral RCCA 217 (held-out 216-221) claimed a goal on a frame where only the
-    catheter was seen and its end stood in for the tip, 8 mm behind the true tip: the
+    catheter was seen and its end stood in for the tip, well behind the true tip: the
     goal region holds that end, but the goal needs the wire's tip seen there."""
     def run(tip_from):
         clock, robot = Clock(), FakeRobot()
