@@ -897,6 +897,15 @@ def decide_blind(k: int, blind_steps: int, limits: LoopLimits) -> Decision:
                     "catheter): open loop")
 
 
+def rolled(axes: dict, deg: float, catheter: bool) -> dict:
+    """A copy of `axes` with the guidewire (and the catheter, if `catheter`) turned `deg`."""
+    out = dict(axes)
+    out["guidewire_rotation_deg"] += deg
+    if catheter:
+        out["catheter_rotation_deg"] += deg
+    return out
+
+
 def target_axes(step: dict, state: LoopState) -> dict:
     """Absolute axis targets (mm, deg) of a plan step, shifted by the plan base and the
     accumulated insertion correction."""
@@ -911,10 +920,7 @@ def target_axes(step: dict, state: LoopState) -> dict:
                                                state.catheter_floor_mm), most)
     if np.isfinite(state.catheter_parked_mm):
         out["catheter_insertion_mm"] = state.catheter_parked_mm
-    out["guidewire_rotation_deg"] += state.roll_offset_deg
-    if state.catheter_follows:
-        out["catheter_rotation_deg"] += state.roll_offset_deg
-    return out
+    return rolled(out, state.roll_offset_deg, state.catheter_follows)
 
 
 @dataclass(frozen=True)
@@ -1459,11 +1465,8 @@ class NavigationLoop:
         sign = 1.0 if st.roll_offset_deg <= 0 else -1.0
         out = {}
         for off in (sign * o for o in rolls_deg):
-            turned = dict(here)
-            turned["guidewire_rotation_deg"] += off
-            if st.catheter_follows:
-                turned["catheter_rotation_deg"] += off
-            self._command(turned, f"plan{st.replans}-{tag}-r{off:g}-c{st.commands}", None)
+            self._command(rolled(here, off, st.catheter_follows),
+                          f"plan{st.replans}-{tag}-r{off:g}-c{st.commands}", None)
             out[off] = look(off)
         return out
 
@@ -1532,10 +1535,8 @@ class NavigationLoop:
                   **self._turn_through(AIM_ROLLS_DEG, f"aim{st.aims}", look)}
         best = max(scores, key=lambda o: scores[o])
         turn = short_way(best, list(scores)[-1])
-        here["guidewire_rotation_deg"] += turn
-        if st.catheter_follows:
-            here["catheter_rotation_deg"] += turn
-        self._command(here, f"plan{st.replans}-aim{st.aims}-c{st.commands}", None)
+        self._command(rolled(here, turn, st.catheter_follows),
+                      f"plan{st.replans}-aim{st.aims}-c{st.commands}", None)
         st.roll_offset_deg = wrap_roll(base + turn)
         self._emit("aim", attempt=st.aims, ostium_mm=gap, turned_deg=best,
                    roll_offset_deg=st.roll_offset_deg,
@@ -1633,9 +1634,7 @@ class NavigationLoop:
         self._command(start, f"{tag}-back-c{st.commands}", None)
         self._probe_check(j, 0.0, 0.0)  # the tools settle there (the twin: one solve a look)
         for off in PROBE_ROLLS_DEG:
-            turned = dict(start)
-            turned["guidewire_rotation_deg"] += off
-            turned["catheter_rotation_deg"] += off
+            turned = rolled(start, off, catheter=True)
             self._command(turned, f"{tag}-r{off:g}-c{st.commands}", None)
             fed, node = 0.0, self._probe_check(j, off, 0.0)
             while fed < lim.probe_advance_mm and node == -1 and st.commands < lim.max_steps:
