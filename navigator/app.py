@@ -144,11 +144,13 @@ def route_view_points(anatomy, plan, target: str) -> np.ndarray:
 
 
 def visible_landmarks(anatomy, carm, margin_px: float = 20.0) -> list[str]:
-    """Landmark labels (not 'start') whose first point projects inside the detector."""
+    """Landmark labels (not `model.UNSEEN`) whose first point projects inside the detector."""
+    from navigator.anatomy.model import UNSEEN
+
     w, h = carm.detector_px
     out = []
     for label, pts in anatomy.landmarks.items():
-        if label == "start":
+        if label in UNSEEN:
             continue
         u, v = carm.project(pts[:1])[0]
         if margin_px <= u < w - margin_px and margin_px <= v < h - margin_px:
@@ -307,12 +309,13 @@ def second_view_checker(anatomy, target: str, view, margin_mm: float = GOAL_MARG
 
 
 def shared_ostium_of(anatomy, target: str):
-    """`phantoms.shared_ostium` of a built-in phantom (the loop's aim there); None for a
-    mesh (its branches' ostia are not known)."""
+    """`phantoms.shared_ostium` of a built-in phantom; for a mesh `regions.shared_ostium`
+    (its `common_origin` landmark; None without one): the loop's aim and probes there."""
     from navigator.anatomy.phantoms import PHANTOMS, shared_ostium
+    from navigator.anatomy.regions import shared_ostium as from_landmarks
 
     if anatomy.name not in PHANTOMS or not anatomy.source.startswith(f"phantom:{anatomy.name}:"):
-        return None
+        return from_landmarks(anatomy, target)
     return shared_ostium(anatomy.name, target)
 
 

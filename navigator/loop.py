@@ -70,6 +70,9 @@ and the LCCA, which part out of one view's plane), a tip seen aim_near_mm to aim
 from it has the roll aimed with the second view: both tools turned through AIM_ROLLS_DEG,
 the tip's direction triangulated after each turn, the roll kept whose tip points most into
 the route's branch rather than the other (`_aim`), once per approach, max_aims per run.
+On such a route (probe_at_shared_ostium) a retry whose tip went on past the ostium in no
+wrong branch is first an ostium probe (`_probe`) from the first retry on, as with
+probe_after_replans 0.
 """
 
 from __future__ import annotations
@@ -213,6 +216,11 @@ class LoopLimits:
                                    # whatif`: from the first retry, 20 mm back and turned
                                    # 120-240 deg, 25 mm of wire in 5 mm steps goes up the
                                    # BCA in seeds 0, 3, 13; in 10 mm steps, in 0 not)
+    probe_at_shared_ostium: bool = True  # probe_after_replans None: on a route through an
+                                   # ostium its branch shares with another (`shared_ostium`;
+                                   # bovine-type arches) probes from the first retry on, as
+                                   # 0 (the 288's bovine runs: LCCA 103 gained, none lost;
+                                   # `bench loop --modes closed,closed-no-ostium-probe`, README)
     max_probes: int = 2            # per run
     probe_reach_mm: float = 50.0   # only for an ostium at most this far along the route
                                    # beyond the route node nearest the tip (stEVE RCCA: every
@@ -1586,11 +1594,15 @@ class NavigationLoop:
                     and not self.in_wrong_branch(np.asarray(obs.tip_mm, float)))
 
     def _probe_due(self, obs: Observation) -> bool:
-        """An ostium probe instead of this retry (`_gone_on` from probe_after_replans on):
+        """An ostium probe instead of this retry (`_gone_on` from probe_after_replans on, or
+        from the first retry on a route through a shared ostium, probe_at_shared_ostium):
         probes left and an ostium ahead of the last good step (`_ostium_ahead`), within
         probe_reach_mm of the tip along the route."""
         lim = self.limits
-        if self.state.probes >= lim.max_probes or not self._gone_on(obs, lim.probe_after_replans):
+        after = lim.probe_after_replans
+        if after is None and lim.probe_at_shared_ostium and self.shared_ostium is not None:
+            after = 0
+        if self.state.probes >= lim.max_probes or not self._gone_on(obs, after):
             return False
         j = self._ostium_ahead()
         tip = np.asarray(obs.tip_mm, float)

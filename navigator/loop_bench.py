@@ -18,6 +18,8 @@ MODES = {
     "closed-wire-led": (True, "steered", {"lead_after_replans": 1}),
     "closed-probe": (True, "steered", {"probe_after_replans": 1}),  # ostium probes
     "closed-probe-early": (True, "steered", {"probe_after_replans": 0}),
+    # no probes before a shared ostium (the default before 2026-12-25's thirteenth session)
+    "closed-no-ostium-probe": (True, "steered", {"probe_at_shared_ostium": False}),
     "closed-pull-back-only": (True, "steered", {"pull_back_only": True}),  # retries never push
     "closed-park-slack": (True, "steered", {"park_slack_mm": 20.0}),  # parked wire unbuckled
     "closed-no-aim": (True, "steered", {"max_aims": 0}),  # no roll aimed at a shared ostium

@@ -171,6 +171,8 @@ def bench_loop_cmd(
                                    "of its buckle at a further stall), "
                                    "closed-no-aim (no roll aimed with the second "
                                    "plane before a shared ostium), "
+                                   "closed-no-ostium-probe (no ostium probes before "
+                                   "a shared ostium), "
                                    "closed-one-plane (the twin without its "
                                    "biplane's second plane), closed-biplane (every tip "
                                    "triangulated from both planes), open-steered, "

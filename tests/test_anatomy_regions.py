@@ -145,3 +145,26 @@ def test_regions_on_the_real_stEVE_mesh_are_separate_and_where_the_landmarks_say
     assert bca & set(R.avoid_faces(steve, "LCCA")) and not bca & set(R.avoid_faces(steve, "RCCA"))
     access = R.access_faces(steve)
     assert len(access) > 50 and not set(access) & set(R.goal_faces(steve, "LCCA"))
+
+
+def test_the_stEVE_common_origin_gives_each_carotid_its_branch_and_the_other(steve):
+    """`landmarks_from_centerlines` marks where the BCA's curve starts at the LCCA's (a
+    bovine-type arch); `shared_ostium` then names the route's arch branch (RCCA: the BCA)
+    and the other, each by the direction from the origin to its first landmark point."""
+    o = steve.landmarks["common_origin"]
+    assert o.shape == (1, 3) and R._local_radius(steve, R._WallIndex(steve), o[0]) > 8.0
+    point, into, others = R.shared_ostium(steve, "RCCA")
+    bca, lcca = (steve.landmarks[b][0] - o[0] for b in ("BCA", "LCCA"))
+    assert np.allclose(point, o[0]) and others.shape == (1, 3)
+    assert np.allclose(into, bca / np.linalg.norm(bca))
+    assert np.allclose(others[0], lcca / np.linalg.norm(lcca))
+    p2, into2, others2 = R.shared_ostium(steve, "LCCA")
+    assert np.allclose(p2, point) and np.allclose(into2, others[0]) and np.allclose(others2[0], into)
+    plain = Anatomy(steve.vertices, steve.faces,
+                    {k: v for k, v in steve.landmarks.items() if k != "common_origin"},
+                    steve.cap_faces, steve.name, steve.source)
+    assert R.shared_ostium(plain, "RCCA") is None and R.shared_ostium(plain, "LCCA") is None
+    bad = Anatomy(steve.vertices, steve.faces, {**steve.landmarks, "common_origin": steve.landmarks["BCA"][:1]},
+                  steve.cap_faces, steve.name, steve.source)
+    with pytest.raises(InputError, match="BCA landmark's first point is the common_origin"):
+        R.shared_ostium(bad, "RCCA")

@@ -204,6 +204,16 @@ def test_the_closed_loop_starts_on_the_real_stEVE_mesh_from_its_centerlines(tmp_
     anatomy = load(str(raw))
     mesh = tmp_path / "steve.obj"
     save(oriented(anatomy, lps_rotation(anatomy)), mesh)
+    # its common origin (BCA and LCCA, one ostium) gives the loop its aim and probes, and
+    # is no landmark to register by (inside the lumen): the twin picks the others
+    from navigator.app import picked_landmarks, shared_ostium_of
+    from navigator.imaging.carm import load_carm
+
+    lps = load(str(mesh))
+    assert "common_origin" in lps.landmarks and shared_ostium_of(lps, "rcca") is not None
+    carm = load_carm().centred_on(np.vstack([lps.landmarks[b] for b in ("BCA", "LCCA", "RCCA")]))
+    picked = picked_landmarks(lps, carm, 1.5, 0)
+    assert "common_origin" not in picked and {"BCA", "LCCA", "RCCA"} <= set(picked)
     row = one_run(str(mesh), "lcca", 0, "closed", str(tmp_path / "out"), max_steps=8)
     assert "error" not in row, row.get("error")
     # moved and stopped for a reason of the loop's own (this machine: the 8 commands used)

@@ -45,7 +45,7 @@ class SeesTip:
         return L.Observation(self.clock.t, True, project(tip)[0], tip, self.i, self.clock.t)
 
 
-def probing_loop(good_deg, **limits):
+def probing_loop(good_deg, shared_ostium=None, **limits):
     clock, robot = Clock(), SlidingRobot(good_deg)
     events = []
     loop = L.NavigationLoop(
@@ -54,8 +54,13 @@ def probing_loop(good_deg, **limits):
         limits=L.LoopLimits(**{"max_steps": 400, "max_retries": 3, "align_mm": np.inf,
                                **limits}), clock=clock,
         sink=events.append,
-        node_radius=lambda pts: np.where(np.asarray(pts)[:, 2] < OSTIUM_Z, 12.0, 4.0))
+        node_radius=lambda pts: np.where(np.asarray(pts)[:, 2] < OSTIUM_Z, 12.0, 4.0),
+        shared_ostium=shared_ostium)
     return loop, robot, events
+
+
+# the branch at z = 20 mm shares its ostium with one parting sideways (a bovine-type arch)
+SHARED = (np.array([0.0, 0.0, OSTIUM_Z]), np.array([0.0, 0.0, 1.0]), np.array([[1.0, 0.0, 0.0]]))
 
 
 def test_a_wire_sliding_past_an_ostium_is_probed_at_every_turn_until_one_takes_it_in():
@@ -118,3 +123,19 @@ def test_a_probe_waits_for_an_ostium_within_its_reach_of_the_tip():
     assert loop._probe_due(seen_at(24.0))       # past it
     loop.state.probes = loop.limits.max_probes
     assert not loop._probe_due(seen_at(8.0))    # none left
+
+
+def test_on_a_route_through_a_shared_ostium_the_probe_comes_at_the_first_retry():
+    """probe_at_shared_ostium (the default): with the route's branch sharing its ostium
+    (`shared_ostium`), probes need no replan first, as probe_after_replans 0 (the 288's
+    bovine runs, README); off, or with no shared ostium, the retry comes at once."""
+    loop, robot, events = probing_loop(150.0, shared_ostium=SHARED)
+    out = loop.run()
+    kinds = [e["type"] for e in events if e["type"] in ("probe", "retry", "probe_found")]
+    assert kinds[:2] == ["probe", "probe_found"] and "retry" not in kinds
+    assert out.stop == L.GOAL and robot.tip[2] >= 56.0
+    for ostium, limits in ((SHARED, {"probe_at_shared_ostium": False}), (None, {})):
+        loop, _robot, events = probing_loop(150.0, shared_ostium=ostium, **limits)
+        loop.run()
+        assert not any(e["type"] == "probe" for e in events)
+        assert any(e["type"] == "retry" for e in events)

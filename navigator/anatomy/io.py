@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from navigator.anatomy import validate as V
-from navigator.anatomy.model import TARGETS, Anatomy
+from navigator.anatomy.model import TARGETS, UNSEEN, Anatomy
 from navigator.anatomy.phantoms import PHANTOMS
 from navigator.errors import InputError
 
@@ -177,7 +177,7 @@ def _annotation_findings(anatomy: Anatomy, ann: str, require: bool, with_regions
                                      f"{ann}: target {label} at {V._at(tip)} is in a vessel of radius "
                                      f"{r:.1f} mm, as wide as the aorta ({min(aorta_r):.1f} mm); a "
                                      "target should mark the distal tip of a branch"))
-        if with_regions and not len(far) and label not in TARGETS:
+        if with_regions and not len(far) and label not in (*TARGETS, *UNSEEN):
             entry["region_faces"] = int(len(R.region_faces(anatomy, P)))
         labels.append(entry)
     out.extend(_axes_findings(anatomy, ann))

@@ -9,7 +9,10 @@ Conventions shared by every stage:
 - `face_adjacency[f, k]` is the face across edge k of face f, the edge from
   `faces[f, k]` to `faces[f, (k + 1) % 3]`; -1 where the edge is open.
 - `landmarks` maps a canonical label (see `LABELS`) to an (N, 3) array of points in mm
-  (one point, or several along a branch, in order).
+  (one point, or several along a branch, in order). `start` (the wire's start) and
+  `common_origin` (on the aorta's centerline where the BCA and the LCCA leave it through
+  one ostium: a bovine-type arch) lie inside the lumen, unseen in a frame: `UNSEEN`, never
+  registration landmarks.
 """
 
 from __future__ import annotations
@@ -29,8 +32,10 @@ LABELS = (
     "LSA",
     "RSA",
     "vertebral",
+    "common_origin",
     "start",
 )
+UNSEEN = ("start", "common_origin")  # marks inside the lumen, not landmarks to register by
 TARGETS = ("LCCA", "RCCA")
 
 

@@ -25,6 +25,34 @@ BRANCHES = ("BCA", "LCCA", "RCCA", "LSA", "RSA", "vertebral")
 ON_THE_WAY = {"LCCA": (), "RCCA": ("BCA",)}
 
 
+COMMON_ORIGIN = ("BCA", "LCCA")  # the branches a `common_origin` landmark is the origin of
+
+
+def shared_ostium(anatomy: Anatomy, target: str):
+    """(point (3,), target_dir (3,), other_dirs (1, 3)) mm / unit, as
+    `phantoms.shared_ostium`, from the `common_origin` landmark: the arch branch on the way
+    to `target` (RCCA: the BCA) and the other of COMMON_ORIGIN, each direction from the
+    origin to the branch's first landmark point; None without the origin or those branches."""
+    t = _target(anatomy, target)
+    mine = (ON_THE_WAY[t] or (t,))[0]
+    marks = anatomy.landmarks
+    if "common_origin" not in marks or mine not in COMMON_ORIGIN or not all(
+            b in marks for b in COMMON_ORIGIN):
+        return None
+    o = np.asarray(marks["common_origin"][0], float)
+
+    def direction(b: str) -> np.ndarray:
+        d = np.asarray(marks[b][0], float) - o
+        n = float(np.linalg.norm(d))
+        if n < 1e-6:
+            raise InputError(f"{anatomy.source or anatomy.name}: the {b} landmark's first "
+                             "point is the common_origin; it must lie in the branch")
+        return d / n
+
+    other = next(b for b in COMMON_ORIGIN if b != mine)
+    return o.copy(), direction(mine), direction(other)[None]
+
+
 # --- exact point-triangle geometry, vectorised over triangles --------------------------
 
 def closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> np.ndarray:

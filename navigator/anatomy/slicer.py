@@ -187,7 +187,9 @@ def landmarks_from_centerlines(directory: str | Path, branch_mm: float = 120.0,
     ascending_aorta (1 point, 20% along the root-to-arch curve), descending_aorta (polyline 60-200 mm
     down the aorta: the access band), BCA and LSA (polylines from where they leave the
     aorta), LCCA and RCCA (polylines from the ostium to `branch_mm` further; the last point
-    is the distal target), vertebral (LVA origin -> basilar junction -> RVA origin).
+    is the distal target), vertebral (LVA origin -> basilar junction -> RVA origin), and
+    common_origin (1 point) where the BCA's curve starts at the LCCA's: the two leave the
+    aorta through one ostium (a bovine-type arch).
     """
     d = Path(directory)
     curves = {}
@@ -229,6 +231,7 @@ def landmarks_from_centerlines(directory: str | Path, branch_mm: float = 120.0,
     bca = from_to(lcca[0][0], rcca[0][0])
     lsa = from_to(aorta[0][0], lva[0][0])
     if bca:
+        marks["common_origin"] = lcca[0][:1].copy()
         s = _leave_parent(*bca, aortic)
         marks["BCA"] = _resample(bca[0], s, _arc(bca[0])[-1], step_mm)
     if lsa:
