@@ -221,7 +221,7 @@ class LoopLimits:
                                    # bovine-type arches) probes from the first retry on, as
                                    # 0 (the 288's bovine runs: LCCA 103 gained, none lost;
                                    # `bench loop --modes closed,closed-no-ostium-probe`, README)
-    max_probes: int = 2            # per run
+    max_probes: int = 2            # per ostium (`_probes_at`)
     probe_reach_mm: float = 50.0   # only for an ostium at most this far along the route
                                    # beyond the route node nearest the tip (stEVE RCCA: every
                                    # probe that found the branch had it within 47 mm; 14 of
@@ -349,6 +349,8 @@ class LoopState:
     near_aim: bool = False         # the tip seen within aim_keep_mm of the shared ostium
                                    # after an aim: the aimed roll is kept (no alignment)
     probes: int = 0                # ostium probes made (`_probe`)
+    probed: list = field(default_factory=list)  # (centre (3,) mm, radius mm) of the
+                                   # ostium node of each probe
     second_looks: int = 0          # the second plane asked so far
     refuted_px: np.ndarray | None = None  # where the tip was when it refuted a goal (px)
 
@@ -1596,17 +1598,25 @@ class NavigationLoop:
     def _probe_due(self, obs: Observation) -> bool:
         """An ostium probe instead of this retry (`_gone_on` from probe_after_replans on, or
         from the first retry on a route through a shared ostium, probe_at_shared_ostium):
-        probes left and an ostium ahead of the last good step (`_ostium_ahead`), within
-        probe_reach_mm of the tip along the route."""
+        an ostium ahead of the last good step (`_ostium_ahead`) with probes left
+        (`_probes_at`), within probe_reach_mm of the tip along the route."""
         lim = self.limits
         after = lim.probe_after_replans
         if after is None and lim.probe_at_shared_ostium and self.shared_ostium is not None:
             after = 0
-        if self.state.probes >= lim.max_probes or not self._gone_on(obs, after):
+        if not self._gone_on(obs, after):
             return False
         j = self._ostium_ahead()
         tip = np.asarray(obs.tip_mm, float)
-        return j > 0 and self._arc_to_node_mm(tip, j) <= lim.probe_reach_mm
+        return (j > 0 and self._probes_at(j) < lim.max_probes
+                and self._arc_to_node_mm(tip, j) <= lim.probe_reach_mm)
+
+    def _probes_at(self, j: int) -> int:
+        """Probes made at the ostium of route node j: those whose ostium node's lumen
+        (centre, radius) meets node j's (a replan moves the nodes; the BCA's and the
+        RCCA's ostia on stEVE, 13 mm apart, have lumens 6.8 and 2.9 mm in radius)."""
+        c, r = self.points[j], float(self.radii[j])
+        return sum(np.linalg.norm(c - p) <= r + rp for p, rp in self.state.probed)
 
     def _arc_to_node_mm(self, p_mm: np.ndarray, j: int) -> float:
         """mm along the route's node centres from the node nearest `p_mm` (3,) to node j
@@ -1617,11 +1627,17 @@ class NavigationLoop:
 
     def _ostium_ahead(self) -> int:
         """The first node from the last good step on whose radius is at most branch_narrow
-        times its predecessor's (the route enters a narrower vessel there: the tip seen at
-        its ostium, in the wide vessel's corridor, has not entered it); -1: none."""
+        times the widest from the node before that step on (the route enters a narrower
+        vessel there: the tip seen at its ostium, in the wide vessel's corridor, has not
+        entered it; a node at the ostium's mouth can have a radius between the two, stEVE
+        RCCA: aorta 12.8, 9.6, BCA 6.8 mm), and so is the node after it (one narrow node
+        is a radius measured across a crease of the wall: stEVE RCCA, 0.07 mm among 3.4);
+        -1: none."""
         r = np.asarray(self.radii, float)
         g = max(self.state.good_step, 1)
-        drops = np.flatnonzero(r[g:] <= self.limits.branch_narrow * r[g - 1:-1]) + g
+        narrow = r[g:] <= self.limits.branch_narrow * np.maximum.accumulate(r[g - 1:-1])
+        stays = narrow & np.append(narrow[1:], True)
+        drops = np.flatnonzero(stays) + g
         return int(drops[0]) if len(drops) else -1
 
     def _probe(self) -> bool:
@@ -1634,6 +1650,7 @@ class NavigationLoop:
         goes on from the node reached (True). None: the wire back at the start (False)."""
         st, lim = self.state, self.limits
         j, st.probes = self._ostium_ahead(), st.probes + 1
+        st.probed.append((self.points[j].copy(), float(self.radii[j])))
         if st.commands >= lim.max_steps:
             return False
         start = dict(st.last_axes)

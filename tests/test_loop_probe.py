@@ -45,7 +45,12 @@ class SeesTip:
         return L.Observation(self.clock.t, True, project(tip)[0], tip, self.i, self.clock.t)
 
 
-def probing_loop(good_deg, shared_ostium=None, **limits):
+def wide_then_narrow(pts):
+    """mm: a 12 mm vessel, then past the ostium at z = OSTIUM_Z a 4 mm branch."""
+    return np.where(np.asarray(pts)[:, 2] < OSTIUM_Z, 12.0, 4.0)
+
+
+def probing_loop(good_deg, shared_ostium=None, radius=wide_then_narrow, **limits):
     clock, robot = Clock(), SlidingRobot(good_deg)
     events = []
     loop = L.NavigationLoop(
@@ -54,8 +59,7 @@ def probing_loop(good_deg, shared_ostium=None, **limits):
         limits=L.LoopLimits(**{"max_steps": 400, "max_retries": 3, "align_mm": np.inf,
                                **limits}), clock=clock,
         sink=events.append,
-        node_radius=lambda pts: np.where(np.asarray(pts)[:, 2] < OSTIUM_Z, 12.0, 4.0),
-        shared_ostium=shared_ostium)
+        node_radius=radius, shared_ostium=shared_ostium)
     return loop, robot, events
 
 
@@ -108,7 +112,8 @@ def test_probes_wait_for_their_replans_and_a_probe_that_finds_no_turn_gives_way_
 def test_a_probe_waits_for_an_ostium_within_its_reach_of_the_tip():
     """probe_reach_mm: the ostium (the route's radius drop at z = 20 mm) must lie at most
     that far along the route beyond the node nearest the tip; a tip 4 mm past it is in
-    reach of any probe."""
+    reach of any probe. max_probes counts the probes at this ostium (their ostium nodes'
+    lumens meet its), not those at another."""
     loop, _robot, _events = probing_loop(150.0, probe_after_replans=0, probe_reach_mm=15.0)
 
     def seen_at(z_mm, x_mm=3.0):
@@ -121,8 +126,30 @@ def test_a_probe_waits_for_an_ostium_within_its_reach_of_the_tip():
     assert not loop._probe_due(seen_at(0.0))    # 20 mm short of it
     assert loop._probe_due(seen_at(8.0))        # 12 mm short
     assert loop._probe_due(seen_at(24.0))       # past it
-    loop.state.probes = loop.limits.max_probes
-    assert not loop._probe_due(seen_at(8.0))    # none left
+    elsewhere = (loop.points[j] + [0.0, 0.0, 30.0], 4.0)  # another ostium's probes
+    loop.state.probed = [elsewhere] * loop.limits.max_probes
+    assert loop._probe_due(seen_at(8.0))
+    here = (loop.points[j] + [0.0, 0.0, 6.0], 4.0)  # this ostium's, the nodes moved 6 mm
+    loop.state.probed = [elsewhere] + [here] * loop.limits.max_probes
+    assert not loop._probe_due(seen_at(8.0))    # none left here
+
+
+def test_the_ostium_ahead_is_the_first_node_narrower_than_the_widest_behind_it():
+    """A node at the ostium's mouth, its radius between the two vessels' (stEVE RCCA: aorta
+    12.8, 9.6, BCA 6.8 mm), does not hide the ostium (each node at least 0.6 times its
+    predecessor: only the BCA's end would count, 49 mm on); past it, the next ostium is
+    the branch's own narrowing, not one node measured narrow (a crease of the wall)."""
+    def tapered(pts):
+        z = np.asarray(pts)[:, 2]
+        r = np.select([z < OSTIUM_Z - 4.0, z < OSTIUM_Z, z < 40.0], [12.0, 9.0, 6.5], 2.5)
+        return np.where(np.isclose(z, 32.0), 0.1, r)
+
+    loop, _robot, _events = probing_loop(150.0, radius=tapered)
+    z = loop.points[:, 2]
+    j = loop._ostium_ahead()
+    assert j == int(np.argmax(z >= OSTIUM_Z)) and z[j - 1] >= OSTIUM_Z - 4.0
+    loop.state.good_step = j + 1
+    assert loop._ostium_ahead() == int(np.argmax(z >= 40.0))
 
 
 def test_on_a_route_through_a_shared_ostium_the_probe_comes_at_the_first_retry():
