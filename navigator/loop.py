@@ -348,9 +348,8 @@ class LoopState:
     aim_armed: bool = True         # an aim is due on this approach to the ostium
     near_aim: bool = False         # the tip seen within aim_keep_mm of the shared ostium
                                    # after an aim: the aimed roll is kept (no alignment)
-    probes: int = 0                # ostium probes made (`_probe`)
-    probed: list = field(default_factory=list)  # (centre (3,) mm, radius mm) of the
-                                   # ostium node of each probe
+    probed: list = field(default_factory=list)  # ostium probes made (`_probe`): the
+                                   # (centre (3,) mm, radius mm) of each one's ostium node
     second_looks: int = 0          # the second plane asked so far
     refuted_px: np.ndarray | None = None  # where the tip was when it refuted a goal (px)
 
@@ -1649,8 +1648,9 @@ class NavigationLoop:
         in the corridor beyond the ostium keeps its roll, the catheter parked: the loop
         goes on from the node reached (True). None: the wire back at the start (False)."""
         st, lim = self.state, self.limits
-        j, st.probes = self._ostium_ahead(), st.probes + 1
+        j = self._ostium_ahead()
         st.probed.append((self.points[j].copy(), float(self.radii[j])))
+        attempt = len(st.probed)
         if st.commands >= lim.max_steps:
             return False
         start = dict(st.last_axes)
@@ -1658,8 +1658,8 @@ class NavigationLoop:
             start[a] = max(start[a] - lim.probe_back_mm, lim.min_insertion_mm)
         start["catheter_insertion_mm"] = min(start["catheter_insertion_mm"],
                                              start["guidewire_insertion_mm"])
-        self._emit("probe", attempt=st.probes, ostium_node=j, back_mm=lim.probe_back_mm)
-        tag = f"plan{st.replans}-probe{st.probes}"
+        self._emit("probe", attempt=attempt, ostium_node=j, back_mm=lim.probe_back_mm)
+        tag = f"plan{st.replans}-probe{attempt}"
         self._command(start, f"{tag}-back-c{st.commands}", None)
         self._probe_check(j, 0.0, 0.0)  # the tools settle there (the twin: one solve a look)
         for off in PROBE_ROLLS_DEG:
