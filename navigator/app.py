@@ -25,6 +25,7 @@ OPEN_LOOP = LoopLimits(correct_mm=math.inf, replan_mm=math.inf, max_deviation_mm
                        wrong_branch_mm=math.inf, align_mm=math.inf)
 
 
+MIN_LUMEN_RADIUS_MM = 1.5  # under the narrowest vessel a route runs in (3-4 mm across)
 REPLAN_BUDGET_S = 0.030  # the planner's share of the 50 ms replanning budget
 
 
@@ -367,20 +368,44 @@ def near_edge(carm, margin_px: float = 40.0):
 def node_radii(anatomy, points: np.ndarray) -> np.ndarray:
     """(N,) mm: the local vessel radius at each point (N,3) (`regions.local_radius`: half
     the chord across the lumen from the nearest wall point), batched on the compiled
-    surface. NaN where the chord meets no wall (an open end)."""
+    surface; on a wall crease measured along the smoothed normal (`lumen_chords`). NaN
+    where the chord meets no wall (an open end)."""
+    return lumen_chords(anatomy, points)[0]
+
+
+def lumen_chords(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """((N,) mm, (N,3), (N,) bool): half the chord across the lumen from each point's (N,3)
+    nearest wall point q, the chord's unit direction from q, and whether it was measured
+    on a crease. Along q -> point for a point on
+    the lumen side of q's face, else along the face's inward normal; where that half-chord
+    is under MIN_LUMEN_RADIUS_MM or meets no wall (q on a crease of a coarse mesh: the
+    normal leaves the lumen through the next face), along the inward normal smoothed over
+    the corners (`Anatomy.vertex_normals`); NaN when that fails too."""
+    from trimesh.triangles import points_to_barycentric
+
     from navigator.geometry import closest_points, ray_hits
     from navigator.planning.planner import context
 
     S = context(anatomy).S
     P = np.asarray(points, float).reshape(-1, 3)
     if len(P) == 0:
-        return np.zeros(0)
+        return np.zeros(0), np.zeros((0, 3)), np.zeros(0, bool)
     Q, face, d = closest_points(S, P)
+    face = np.asarray(face, int)
     n = np.asarray(anatomy.face_normals, float)[face]
     inside = (d > 1e-6) & (np.einsum("ij,ij->i", P - Q, n) < 0)  # lumen side of its face
     U = np.where(inside[:, None], (P - Q) / np.maximum(d, 1e-12)[:, None], -n)
     t, _f, _q = ray_hits(S, Q, U, skip_faces=face)
-    return np.where(np.isfinite(t), 0.5 * t, np.where(d > 0, d, np.nan))
+    r = np.where(np.isfinite(t), 0.5 * t, np.where(d > 0, d, np.nan))
+    crease = ~(r >= MIN_LUMEN_RADIUS_MM)
+    if crease.any():
+        f = face[crease]
+        w = points_to_barycentric(anatomy.triangles[f], Q[crease])
+        m = -np.einsum("ij,ijk->ik", w, anatomy.vertex_normals[anatomy.faces[f]])
+        U[crease] = m / np.maximum(np.linalg.norm(m, axis=1), 1e-12)[:, None]
+        t, _f, _q = ray_hits(S, Q[crease], U[crease], skip_faces=f)
+        r[crease] = np.where(0.5 * t >= MIN_LUMEN_RADIUS_MM, 0.5 * t, np.nan)
+    return r, U, crease
 
 
 def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
@@ -606,21 +631,26 @@ def first_plan(anatomy, target: str, seed: int, carm, margin_px: float = FRAME_M
 
 
 def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """((N,3) mm, (N,) mm): the lumen centre beside each wall contact point (the contact
-    moved along the inward wall normal by the local radius) and that radius."""
+    """((N,3) mm, (N,) mm): the lumen centre beside each wall contact point (N,3) of a
+    route (the contact moved along the inward wall normal by the local radius,
+    `lumen_chords`) and that radius."""
     from navigator.geometry import closest_points
     from navigator.planning.planner import context
 
     P = np.asarray(points, float).reshape(-1, 3)
     S = context(anatomy).S
     _q, face, _d = closest_points(S, P)
-    r = node_radii(anatomy, P)
-    r = np.where(np.isfinite(r), r, 0.0)
+    r, U, crease = lumen_chords(anatomy, P)
+    r0 = r.copy()
+    for i in np.flatnonzero(~np.isfinite(r0)):  # no chord even on the smoothed normal
+        v = r0[max(0, i - 3):i + 4]
+        r[i] = np.median(v[np.isfinite(v)]) if np.isfinite(v).any() else 0.0
     # a contact at a branch ostium measures its chord into the branch: cap each radius by
     # the median of its neighbours' (+-3 nodes)
     med = np.array([np.median(r[max(0, i - 3):i + 4]) for i in range(len(r))])
     r = np.minimum(r, med)
     n = S.normals[np.asarray(face, int)]
+    n[crease] = -U[crease]
     return P - r[:, None] * n, r
 
 

@@ -44,6 +44,66 @@ def test_node_radii_match_local_radius_on_a_tube_and_the_phantom(classic):
     assert np.nanmax(np.abs(got - ref)) < 1.5
 
 
+def _creased_tube(length_mm: float = 60.0, radius_mm: float = 5.0, spike_mm: float = 9.0):
+    """A straight tube along z whose cross-section (a 32-gon of `radius_mm`) has one corner
+    pulled out to x = `spike_mm`: a wall crease with a 27 deg lumen wedge along the tube."""
+    from navigator.anatomy.model import Anatomy
+
+    a = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    ring = np.c_[radius_mm * np.cos(a), radius_mm * np.sin(a)]
+    ring[0] = (spike_mm, 0.0)
+    z = np.arange(0.0, length_mm + 1e-9, 2.0)
+    k, m = len(ring), len(z)
+    V = np.r_[np.c_[np.tile(ring, (m, 1)), np.repeat(z, k)], [[0, 0, z[0]], [0, 0, z[-1]]]]
+    at = lambda j, i: j * k + i % k  # noqa: E731
+    F = [f for j in range(m - 1) for i in range(k) for f in (
+        (at(j, i), at(j, i + 1), at(j + 1, i + 1)), (at(j, i), at(j + 1, i + 1), at(j + 1, i)))]
+    sides = len(F)
+    F += [(m * k, at(0, i + 1), at(0, i)) for i in range(k)]
+    F += [(m * k + 1, at(m - 1, i), at(m - 1, i + 1)) for i in range(k)]
+    caps = np.arange(len(F)) >= sides
+    return Anatomy(V, np.array(F), cap_faces=caps, name="creased tube")
+
+
+def test_a_chord_on_a_wall_crease_is_measured_along_the_smoothed_normal():
+    """On the crease the face's own inward normal leaves the lumen through the next face
+    (stEVE's coarse mesh: radii of 0.07 mm among 3.4): the chord runs along the corner
+    normals' mean instead, across the lumen, and the route's lumen centre there lies in the
+    lumen."""
+    from navigator.geometry import closest_points, contains_points, ray_hits
+    from navigator.planning.planner import context
+
+    tube = _creased_tube()
+    on_crease, on_wall = np.array([[9.0, 0.0, 31.0]]), np.array([[0.0, 5.0, 31.0]])
+    S = context(tube).S
+    face = np.asarray(closest_points(S, on_crease)[1], int)
+    t_face = ray_hits(S, on_crease, -tube.face_normals[face], skip_faces=face)[0]
+    assert not (np.isfinite(t_face[0]) and 0.5 * t_face[0] >= A.MIN_LUMEN_RADIUS_MM)
+    r, u, crease = A.lumen_chords(tube, np.r_[on_crease, on_wall])
+    assert crease.tolist() == [True, False]
+    assert r[0] == pytest.approx(7.0, abs=0.05)  # from x = 9 across the axis to x = -5
+    assert np.allclose(u[0], [-1, 0, 0], atol=1e-6)
+    assert r[1] == pytest.approx(5.0 * np.cos(np.pi / 32), abs=0.05)  # a 32-gon's apothem
+    route = np.array([[0.0, 5.0, 25.0], [0.0, 5.0, 28.0], [9.0, 0.0, 31.0], [0.0, 5.0, 34.0]])
+    centres, radii = A.lumen_centres(tube, route)
+    assert radii[2] == pytest.approx(np.median(A.node_radii(tube, route)), abs=1e-9)
+    assert np.all(contains_points(S, centres))
+    assert abs(centres[2, 1]) < 1e-6 and 0.0 < centres[2, 0] < 9.0  # on the crease's side
+
+
+def test_a_node_with_no_chord_takes_its_neighbours_radius(monkeypatch):
+    """No chord even along the smoothed normal (NaN): the node's radius is the median of
+    its neighbours' (+-3 nodes), not 0 (a corridor pinched onto the wall)."""
+    tube = straight_tube(60.0, 5.0, 2000)
+    route = np.c_[np.zeros(5), np.full(5, 5.0), np.linspace(20, 40, 5)]
+    r, u, crease = A.lumen_chords(tube, route)
+    r = r.copy()
+    r[2] = np.nan
+    monkeypatch.setattr(A, "lumen_chords", lambda anatomy, points: (r.copy(), u, crease))
+    _centres, radii = A.lumen_centres(tube, route)
+    assert radii[2] == pytest.approx(np.median(np.delete(r, 2)), abs=1e-9)
+
+
 def _leaving_first(monkeypatch, n: int, by_mm: float = 13.6) -> None:
     """The first `n` plans that make_plan measures leave the lumen by `by_mm` (which seeds
     leave it on a phantom depends on the machine: its mesh and the RRT's floats differ)."""

@@ -124,6 +124,16 @@ class Anatomy:
         return np.divide(c, norm, out=np.zeros_like(c), where=norm > 0)
 
     @cached_property
+    def vertex_normals(self) -> np.ndarray:
+        """(V, 3) unit normals out of the lumen at the corners: the area-weighted mean of
+        their faces' normals (zero at a corner of degenerate faces only)."""
+        n = np.zeros_like(self.vertices)
+        for k in range(3):
+            np.add.at(n, self.faces[:, k], self._cross)
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+    @cached_property
     def face_centers(self) -> np.ndarray:
         """(F, 3) float64 mm: face centroids."""
         return self.triangles.mean(axis=1)
