@@ -376,11 +376,11 @@ def node_radii(anatomy, points: np.ndarray) -> np.ndarray:
 def lumen_chords(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """((N,) mm, (N,3), (N,) bool): half the chord across the lumen from each point's (N,3)
     nearest wall point q, the chord's unit direction from q, and whether it was measured
-    on a crease. Along q -> point for a point on
-    the lumen side of q's face, else along the face's inward normal; where that half-chord
-    is under MIN_LUMEN_RADIUS_MM or meets no wall (q on a crease of a coarse mesh: the
-    normal leaves the lumen through the next face), along the inward normal smoothed over
-    the corners (`Anatomy.vertex_normals`); NaN when that fails too."""
+    on a crease. Along q -> point for a point on the lumen side of q's face, else along
+    the face's inward normal; where that half-chord is under MIN_LUMEN_RADIUS_MM or meets
+    no wall (q on a crease of a coarse mesh: the normal leaves the lumen through the next
+    face), along the inward normal smoothed over the corners (`Anatomy.vertex_normals`);
+    NaN when that fails too."""
     from trimesh.triangles import points_to_barycentric
 
     from navigator.geometry import closest_points, ray_hits

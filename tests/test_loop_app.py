@@ -55,7 +55,7 @@ def _creased_tube(length_mm: float = 60.0, radius_mm: float = 5.0, spike_mm: flo
     z = np.arange(0.0, length_mm + 1e-9, 2.0)
     k, m = len(ring), len(z)
     V = np.r_[np.c_[np.tile(ring, (m, 1)), np.repeat(z, k)], [[0, 0, z[0]], [0, 0, z[-1]]]]
-    at = lambda j, i: j * k + i % k  # noqa: E731
+    at = lambda j, i: j * k + i % k
     F = [f for j in range(m - 1) for i in range(k) for f in (
         (at(j, i), at(j, i + 1), at(j + 1, i + 1)), (at(j, i), at(j + 1, i + 1), at(j + 1, i)))]
     sides = len(F)
