@@ -373,10 +373,10 @@ def node_radii(anatomy, points: np.ndarray) -> np.ndarray:
     return lumen_chords(anatomy, points)[0]
 
 
-def lumen_chords(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """((N,) mm, (N,3), (N,) bool): half the chord across the lumen from each point's (N,3)
-    nearest wall point q, the chord's unit direction from q, and whether it was measured
-    on a crease. Along q -> point for a point on the lumen side of q's face, else along
+def lumen_chords(anatomy, points: np.ndarray) -> tuple[np.ndarray, ...]:
+    """((N,) mm, (N,3), (N,) bool, (N,) int): half the chord across the lumen from each
+    point's (N,3) nearest wall point q, the chord's unit direction from q, whether it was
+    measured on a crease, and q's face. Along q -> point for a point on the lumen side of q's face, else along
     the face's inward normal; where that half-chord is under MIN_LUMEN_RADIUS_MM or meets
     no wall (q on a crease of a coarse mesh: the normal leaves the lumen through the next
     face), along the inward normal smoothed over the corners (`Anatomy.vertex_normals`);
@@ -389,7 +389,7 @@ def lumen_chords(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     S = context(anatomy).S
     P = np.asarray(points, float).reshape(-1, 3)
     if len(P) == 0:
-        return np.zeros(0), np.zeros((0, 3)), np.zeros(0, bool)
+        return np.zeros(0), np.zeros((0, 3)), np.zeros(0, bool), np.zeros(0, int)
     Q, face, d = closest_points(S, P)
     face = np.asarray(face, int)
     n = np.asarray(anatomy.face_normals, float)[face]
@@ -405,7 +405,7 @@ def lumen_chords(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
         U[crease] = m / np.maximum(np.linalg.norm(m, axis=1), 1e-12)[:, None]
         t, _f, _q = ray_hits(S, Q[crease], U[crease], skip_faces=f)
         r[crease] = np.where(0.5 * t >= MIN_LUMEN_RADIUS_MM, 0.5 * t, np.nan)
-    return r, U, crease
+    return r, U, crease, face
 
 
 def true_in_goal(anatomy, target: str, tip_mm: np.ndarray) -> bool:
@@ -634,13 +634,10 @@ def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """((N,3) mm, (N,) mm): the lumen centre beside each wall contact point (N,3) of a
     route (the contact moved along the inward wall normal by the local radius,
     `lumen_chords`) and that radius."""
-    from navigator.geometry import closest_points
     from navigator.planning.planner import context
 
     P = np.asarray(points, float).reshape(-1, 3)
-    S = context(anatomy).S
-    _q, face, _d = closest_points(S, P)
-    r, U, crease = lumen_chords(anatomy, P)
+    r, U, crease, face = lumen_chords(anatomy, P)
     r0 = r.copy()
     for i in np.flatnonzero(~np.isfinite(r0)):  # no chord even on the smoothed normal
         v = r0[max(0, i - 3):i + 4]
@@ -649,7 +646,7 @@ def lumen_centres(anatomy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # the median of its neighbours' (+-3 nodes)
     med = np.array([np.median(r[max(0, i - 3):i + 4]) for i in range(len(r))])
     r = np.minimum(r, med)
-    n = S.normals[np.asarray(face, int)]
+    n = context(anatomy).S.normals[face]
     n[crease] = -U[crease]
     return P - r[:, None] * n, r
 

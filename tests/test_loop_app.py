@@ -79,7 +79,7 @@ def test_a_chord_on_a_wall_crease_is_measured_along_the_smoothed_normal():
     face = np.asarray(closest_points(S, on_crease)[1], int)
     t_face = ray_hits(S, on_crease, -tube.face_normals[face], skip_faces=face)[0]
     assert not (np.isfinite(t_face[0]) and 0.5 * t_face[0] >= A.MIN_LUMEN_RADIUS_MM)
-    r, u, crease = A.lumen_chords(tube, np.r_[on_crease, on_wall])
+    r, u, crease, _face = A.lumen_chords(tube, np.r_[on_crease, on_wall])
     assert crease.tolist() == [True, False]
     assert r[0] == pytest.approx(7.0, abs=0.05)  # from x = 9 across the axis to x = -5
     assert np.allclose(u[0], [-1, 0, 0], atol=1e-6)
@@ -96,10 +96,10 @@ def test_a_node_with_no_chord_takes_its_neighbours_radius(monkeypatch):
     its neighbours' (+-3 nodes), not 0 (a corridor pinched onto the wall)."""
     tube = straight_tube(60.0, 5.0, 2000)
     route = np.c_[np.zeros(5), np.full(5, 5.0), np.linspace(20, 40, 5)]
-    r, u, crease = A.lumen_chords(tube, route)
+    r, u, crease, face = A.lumen_chords(tube, route)
     r = r.copy()
     r[2] = np.nan
-    monkeypatch.setattr(A, "lumen_chords", lambda anatomy, points: (r.copy(), u, crease))
+    monkeypatch.setattr(A, "lumen_chords", lambda anatomy, points: (r.copy(), u, crease, face))
     _centres, radii = A.lumen_centres(tube, route)
     assert radii[2] == pytest.approx(np.median(np.delete(r, 2)), abs=1e-9)
 
